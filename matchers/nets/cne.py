@@ -86,7 +86,7 @@ class CNeNet(nn.Module):
         """Build from the TF checkpoint's variables (name -> array), mapped by name.
 
         ``Optimization/*``, ``global_step`` and ``beta*_power`` are ignored. BN ``gamma``/``beta``
-        (first-release checkpoints) must be 1/0 since the port has no affine BN.
+        (first-release checkpoints) must be 1/0 since the port has no affine BN. Returned in eval mode.
         """
         hidden = sorted(
             {int(m.group(1)) for k in variables if (m := re.match(r"Matchnet/hidden-(\d+)/", k))}
@@ -147,4 +147,4 @@ class CNeNet(nn.Module):
                 if tuple(value.shape) != tuple(target.shape):
                     raise ValueError(f"{name}: shape {tuple(value.shape)} does not fit {tuple(target.shape)}")
                 target.copy_(value)
-        return net
+        return net.eval()

@@ -285,9 +285,9 @@ class LeCoTNet(nn.Module):
     ) -> "LeCoTNet":
         """Build the net from an official checkpoint (path, ``{'state_dict': ...}`` or bare state_dict).
 
-        The ``module.`` prefix is stripped; keys and shapes are checked strictly.
+        The ``module.`` prefix is stripped; keys and shapes are checked strictly. Returned in eval mode.
         """
         state, source = read_checkpoint(path_or_state, map_location, trusted)
         net = cls()
         load_strict(net, state, source)
-        return net
+        return net.eval()

@@ -188,10 +188,13 @@ class OANetNet(nn.Module):
         trusted: bool = False,
         **kwargs: Any,
     ) -> "OANetNet":
-        """Build from an official checkpoint; ``side_channels`` is read from the first conv if not given."""
+        """Build from an official checkpoint (as :meth:`LeCoTNet.load_official`), in eval mode.
+
+        ``side_channels`` is read from the first conv unless given.
+        """
         state, source = read_checkpoint(path_or_state, map_location, trusted)
         if "side_channels" not in kwargs and "weights_init.conv1.weight" in state:
             kwargs["side_channels"] = int(state["weights_init.conv1.weight"].shape[1]) - 4
         net = cls(**kwargs)
         load_strict(net, state, source)
-        return net
+        return net.eval()
