@@ -1,0 +1,10 @@
+"""hloc-style visual localization with learned correspondence pruning."""
+import logging
+
+import pycolmap
+
+logger = logging.getLogger("loc_pipeline")
+
+pycolmap.logging.minloglevel = 2
+
+__version__ = "0.1.0"

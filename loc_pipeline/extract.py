@@ -1,0 +1,155 @@
+"""Stage 1: OpenCV SIFT (RootSIFT) features into hloc's features.h5 layout.
+
+One group per image path relative to the image root; ``keypoints`` (N, 2) float32 in original-image pixels
+with hloc's convention (centre of the top-left pixel = (0, 0)), ``descriptors`` (D, N), ``scores`` (N,),
+``scales`` (N,), ``oris`` (N,) in degrees, ``image_size`` (2,) = [W, H]. Keypoints stay float32 (hloc's
+float16 rounds them to 1 px above 1024).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .h5store import H5Writer
+
+logger = logging.getLogger("loc_pipeline")
+
+DEFAULT_CONF = {
+    "max_keypoints": 4096,
+    "rootsift": True,
+    "resize_max": 1600,
+    "contrast_threshold": 0.01,
+    "edge_threshold": 10.0,
+    "n_octave_layers": 3,
+    "descriptor_dtype": "float32",
+}
+
+IMAGE_GLOBS = ("*.jpg", "*.jpeg", "*.png", "*.JPG", "*.JPEG", "*.PNG")
+
+
+class ImageError(ValueError):
+    """An image that cannot be read (missing, zero bytes, truncated, not an image)."""
+
+
+def list_images(image_dir: Path) -> list[str]:
+    """Every image below ``image_dir``, as POSIX paths relative to it, sorted."""
+    names = {p.relative_to(image_dir).as_posix() for g in IMAGE_GLOBS for p in Path(image_dir).rglob(g)}
+    return sorted(names)
+
+
+def read_gray(path: Path) -> np.ndarray:
+    """Grayscale uint8 image, EXIF orientation ignored (as hloc); ImageError naming the file otherwise."""
+    path = Path(path)
+    if not path.exists():
+        raise ImageError(f"{path}: image not found")
+    if path.stat().st_size == 0:
+        raise ImageError(f"{path}: empty file (0 bytes)")
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+    if image is None or image.size == 0:
+        raise ImageError(f"{path}: not a readable image (corrupt or truncated?)")
+    return image
+
+
+def sift_features(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
+    """SIFT on a grayscale uint8 image; keypoints returned in that image's pixels (hloc convention)."""
+    sift = cv2.SIFT_create(nfeatures=conf["max_keypoints"], nOctaveLayers=conf["n_octave_layers"],
+                           contrastThreshold=conf["contrast_threshold"], edgeThreshold=conf["edge_threshold"])
+    kpts, desc = sift.detectAndCompute(image, None)
+    n = len(kpts)
+    if n == 0 or desc is None:
+        return {"keypoints": np.zeros((0, 2), np.float32), "descriptors": np.zeros((128, 0), np.float32),
+                "scores": np.zeros(0, np.float32), "scales": np.zeros(0, np.float32),
+                "oris": np.zeros(0, np.float32)}
+    xy = np.array([k.pt for k in kpts], np.float64)
+    response = np.array([k.response for k in kpts], np.float32)
+    size = np.array([k.size for k in kpts], np.float32)
+    angle = np.array([k.angle for k in kpts], np.float32)
+    order = np.lexsort((xy[:, 1], xy[:, 0], -response))[: conf["max_keypoints"]]
+    desc = desc[order].astype(np.float32)
+    if conf["rootsift"]:
+        desc /= np.maximum(np.abs(desc).sum(1, keepdims=True), 1e-12)
+        desc = np.sqrt(desc)
+    else:
+        desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    return {"keypoints": xy[order], "descriptors": desc.T.copy(), "scores": response[order],
+            "scales": size[order], "oris": angle[order]}
+
+
+def extract_image(path: Path, conf: dict) -> dict[str, np.ndarray]:
+    """Features of one image file, keypoints rescaled to the original resolution."""
+    image = read_gray(path)
+    height, width = image.shape[:2]
+    scale = 1.0
+    if conf["resize_max"] and max(width, height) > conf["resize_max"]:
+        scale = conf["resize_max"] / max(width, height)
+        size = (int(round(width * scale)), int(round(height * scale)))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    feats = sift_features(image, conf)
+    if scale != 1.0:
+        factor = np.array([width / image.shape[1], height / image.shape[0]])
+        feats["keypoints"] = (feats["keypoints"] + 0.5) * factor - 0.5
+        feats["scales"] = feats["scales"] * float(factor.mean())
+    feats["keypoints"] = feats["keypoints"].astype(np.float32)
+    feats["descriptors"] = feats["descriptors"].astype(conf["descriptor_dtype"])
+    feats["image_size"] = np.array([width, height], np.int64)
+    return feats
+
+
+def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[str] | None = None,
+         overwrite: bool = False, skip_unreadable: bool = False) -> Path:
+    """Extract features of ``image_list`` (default: all images) into ``feature_path``; resumes."""
+    conf = {**DEFAULT_CONF, **conf}
+    image_dir = Path(image_dir)
+    names = list(image_list) if image_list is not None else list_images(image_dir)
+    if not names:
+        raise ImageError(f"{image_dir}: no images found")
+    writer = H5Writer(feature_path, {"extract": conf}, "features", overwrite=overwrite)
+    todo = [n for n in dict.fromkeys(names) if n not in writer.done]
+    skipped: list[str] = []
+    empty = 0
+    try:
+        for name in tqdm(todo, desc="extract", unit="img", disable=not todo):
+            try:
+                feats = extract_image(image_dir / name, conf)
+            except ImageError as err:
+                if not skip_unreadable:
+                    raise
+                logger.warning("skipping unreadable image: %s", err)
+                skipped.append(name)
+                continue
+            empty += len(feats["keypoints"]) == 0
+            writer.add(name, feats, {"keypoints": {"uncertainty": 1.0}})
+    finally:
+        writer.flush()
+    writer.finalize()
+    logger.info("extract: %d images (%d new, %d already done, %d skipped unreadable, %d without keypoints) -> %s",
+                len(names), len(todo) - len(skipped), len(names) - len(todo), len(skipped), empty, feature_path)
+    if skipped:
+        (Path(feature_path).with_name(Path(feature_path).stem + "_skipped.txt")).write_text("\n".join(skipped) + "\n")
+    return Path(feature_path)
+
+
+def _cli() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image_dir", type=Path, required=True)
+    parser.add_argument("--features", type=Path, required=True, help="output features .h5")
+    parser.add_argument("--image_list", type=Path, help="text file with one image name per line")
+    parser.add_argument("--max_keypoints", type=int, default=DEFAULT_CONF["max_keypoints"])
+    parser.add_argument("--resize_max", type=int, default=DEFAULT_CONF["resize_max"])
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--skip-unreadable", action="store_true")
+    args = parser.parse_args()
+    names = args.image_list.read_text().split() if args.image_list else None
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    main({"max_keypoints": args.max_keypoints, "resize_max": args.resize_max}, args.image_dir, args.features,
+         names, args.overwrite, args.skip_unreadable)
+
+
+if __name__ == "__main__":
+    _cli()

@@ -1,0 +1,243 @@
+"""hloc's file formats: features/matches h5 layouts, pairs, query lists with intrinsics, pose results.
+
+Every reader names the file (and line or key) it fails on; every writer is atomic (temporary file + rename),
+so a crash never leaves a half-written text file behind.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import h5py
+import numpy as np
+import pycolmap
+
+
+class FormatError(ValueError):
+    """A file that does not hold what its format promises; the message names the file and the place."""
+
+
+def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
+    """hloc's pair key: both names with '/' replaced by '-', joined by ``separator``."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def names_to_pair_old(name0: str, name1: str) -> str:
+    """hloc's legacy flat pair key (``_`` separator), still readable."""
+    return names_to_pair(name0, name1, separator="_")
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: Path, data) -> None:
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+
+
+# --------------------------------------------------------------------------------------------------- h5 readers
+def open_h5(path: Path, mode: str = "r") -> h5py.File:
+    """Open an h5 file, turning h5py's cryptic errors on missing or truncated files into FormatError."""
+    path = Path(path)
+    if mode == "r" and not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        return h5py.File(path, mode, libver="latest")
+    except OSError as err:
+        raise FormatError(f"{path}: not a readable HDF5 file ({err}); delete it and rerun") from err
+
+
+def list_h5_names(path: Path) -> list[str]:
+    """Names of the items of a features or matches file: every group that holds datasets (hloc's rule)."""
+    names: set[str] = set()
+    with open_h5(path) as f:
+        f.visititems(lambda key, obj: names.add(obj.parent.name.strip("/")) if isinstance(obj, h5py.Dataset) else None)
+    return sorted(names)
+
+
+def read_features(path: Path, name: str, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """All datasets (or ``keys``) of image ``name`` in a features file."""
+    with open_h5(path) as f:
+        if name not in f:
+            raise KeyError(f"{path}: no features for image '{name}' (names are paths relative to the image folder)")
+        group = f[name]
+        keys = list(group.keys()) if keys is None else keys
+        return {k: group[k][()] for k in keys}
+
+
+def get_keypoints(path: Path, name: str) -> np.ndarray:
+    """Keypoints (N, 2) of ``name`` in hloc's convention (centre of the top-left pixel = (0, 0))."""
+    return read_features(path, name, ["keypoints"])["keypoints"].astype(np.float64)
+
+
+def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
+    """Key of the pair in a matches file and whether it is stored reversed, trying hloc's four key forms."""
+    for key, reverse in ((names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True),
+                         (names_to_pair_old(name0, name1), False), (names_to_pair_old(name1, name0), True)):
+        if key in hfile and isinstance(hfile[key], h5py.Group) and "matches0" in hfile[key]:
+            return key, reverse
+    raise KeyError(f"{hfile.filename}: no matches for pair ({name0}, {name1}); was it matched with another pairs file?")
+
+
+def get_matches(source: Path | h5py.File, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """Matches (M, 2) [index in name0, index in name1] and their scores (M,), as hloc's get_matches.
+
+    ``source`` is a matches file path or an already open h5py.File (to read many pairs cheaply).
+    """
+    if isinstance(source, h5py.File):
+        key, reverse = find_pair(source, name0, name1)
+        matches = source[key]["matches0"][()]
+        scores = source[key]["matching_scores0"][()]
+    else:
+        with open_h5(source) as f:
+            return get_matches(f, name0, name1)
+    idx = np.where(matches != -1)[0]
+    matches = np.stack([idx, matches[idx]], -1).astype(np.int64)
+    if reverse:
+        matches = np.flip(matches, -1).copy()
+    return matches, scores[idx].astype(np.float32)
+
+
+def check_provenance(path: Path, config: dict, what: str) -> None:
+    """Refuse to reuse an h5 file made with another config, saying which keys differ."""
+    with open_h5(path) as f:
+        stored = f.attrs.get("config")
+    if stored is None:
+        raise FormatError(f"{path}: has no 'config' attribute (not written by loc_pipeline?); use --overwrite")
+    stored = json.loads(stored)
+    if stored != config:
+        diff = sorted(set(_flatten(stored).items()) ^ set(_flatten(config).items()))
+        keys = sorted({k for k, _ in diff})
+        details = "; ".join(f"{k}: file has {_flatten(stored).get(k)!r}, config has {_flatten(config).get(k)!r}" for k in keys)
+        raise FormatError(f"{path}: {what} made with a different config ({details}); "
+                          "use --overwrite to recompute or another --outputs folder")
+
+
+def config_hash(config: dict) -> str:
+    import hashlib
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.dumps(v)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------- text formats
+def read_pairs(path: Path) -> list[tuple[str, str]]:
+    """Pairs file: one ``name0 name1`` per line (hloc); blank lines and ``#`` comments skipped."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: pairs file not found")
+    pairs = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 2:
+            raise FormatError(f"{path}:{i}: expected 'name0 name1', got {line!r}")
+        pairs.append((parts[0], parts[1]))
+    return pairs
+
+
+def write_pairs(path: Path, pairs: Iterable[tuple[str, str]]) -> Path:
+    atomic_write_text(Path(path), "".join(f"{a} {b}\n" for a, b in pairs))
+    return Path(path)
+
+
+def parse_retrieval(path: Path) -> dict[str, list[str]]:
+    """``{query: [db, ...]}`` in file order, from a pairs or retrieval file."""
+    retrieval: dict[str, list[str]] = {}
+    for q, r in read_pairs(path):
+        retrieval.setdefault(q, []).append(r)
+    return retrieval
+
+
+def read_query_list(path: Path) -> list[tuple[str, pycolmap.Camera]]:
+    """Query list with intrinsics: ``name MODEL WIDTH HEIGHT params...`` per line (Aachen, hloc)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: query list not found")
+    queries = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 5:
+            raise FormatError(f"{path}:{i}: expected 'name MODEL WIDTH HEIGHT params...', got {line!r}")
+        name, model, width, height, *params = parts
+        try:
+            camera = pycolmap.Camera(model=model, width=int(width), height=int(height),
+                                     params=np.array(params, dtype=np.float64))
+        except (ValueError, TypeError, RuntimeError) as err:
+            raise FormatError(f"{path}:{i}: invalid camera {model} {width} {height} {params}: {err}") from err
+        queries.append((name, camera))
+    return queries
+
+
+def write_query_list(path: Path, queries: Iterable[tuple[str, pycolmap.Camera]]) -> Path:
+    lines = []
+    for name, cam in queries:
+        params = " ".join(repr(float(p)) for p in cam.params)
+        lines.append(f"{name} {cam.model.name} {cam.width} {cam.height} {params}\n")
+    atomic_write_text(Path(path), "".join(lines))
+    return Path(path)
+
+
+def pose_to_line(name: str, cam_from_world: pycolmap.Rigid3d) -> str:
+    qx, qy, qz, qw = (float(v) for v in cam_from_world.rotation.quat)
+    tx, ty, tz = (float(v) for v in cam_from_world.translation)
+    return f"{name} {qw!r} {qx!r} {qy!r} {qz!r} {tx!r} {ty!r} {tz!r}\n"
+
+
+def write_poses(path: Path, poses: dict[str, pycolmap.Rigid3d], basename: bool = True) -> Path:
+    """hloc results: ``name qw qx qy qz tx ty tz`` (world-to-camera); ``basename`` as hloc/Aachen do."""
+    lines = [pose_to_line(name.split("/")[-1] if basename else name, pose) for name, pose in poses.items()]
+    atomic_write_text(Path(path), "".join(lines))
+    return Path(path)
+
+
+def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
+    """Read a results / ground-truth file in hloc's format, keyed by the name as written."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: poses file not found")
+    poses = {}
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise FormatError(f"{path}:{i}: expected 'name qw qx qy qz tx ty tz', got {line!r}")
+        try:
+            qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:])
+        except ValueError as err:
+            raise FormatError(f"{path}:{i}: non-numeric pose: {line!r}") from err
+        q = np.array([qx, qy, qz, qw])
+        if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-8:
+            raise FormatError(f"{path}:{i}: invalid quaternion in {line!r}")
+        poses[parts[0]] = pycolmap.Rigid3d(pycolmap.Rotation3d(q / np.linalg.norm(q)), np.array([tx, ty, tz]))
+    return poses

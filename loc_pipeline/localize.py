@@ -1,0 +1,220 @@
+"""Main job: ``python -m loc_pipeline.localize --dataset NAME`` — features → pairs → matching →
+triangulation → localization → evaluation, printing the accuracy table (conditions × thresholds).
+
+Writes ``OUTPUTS/results.txt`` (hloc format) and ``OUTPUTS/manifest.json`` (paths of every stage's output,
+resolved config, versions, stage timings, evaluation). Every stage resumes; ``--overwrite`` recomputes.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, config as config_mod, datasets, evaluate, extract, localization, match, pairs, triangulate
+from .datasets.base import Split
+from .io import atomic_write_json, atomic_write_text, config_hash, read_poses
+
+logger = logging.getLogger("loc_pipeline")
+
+EXHAUSTIVE_MAX_DB = 60
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m loc_pipeline.localize", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", choices=datasets.NAMES, default=None,
+                   help="dataset to localize (default: the config's 'dataset', else 'synthetic', the embedded scene)")
+    p.add_argument("--data-dir", type=Path, help="dataset folder (default: datasets/<name>)")
+    p.add_argument("--config", type=Path, help="YAML config (e.g. configs/aachen/sift_lecot.yaml)")
+    p.add_argument("--matcher", help="matcher name (resets the config's matcher section); see matchers.available()")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set matcher.ratio_threshold=0.8 (repeatable)")
+    p.add_argument("--outputs", type=Path, help="output folder (default: outputs/<dataset>/<matcher>)")
+    p.add_argument("--overwrite", action="store_true", help="recompute every stage instead of resuming")
+    p.add_argument("--skip-unreadable", action="store_true",
+                   help="skip unreadable images with a warning instead of stopping")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic scene (default 0)")
+    p.add_argument("--folds", type=int, default=3, help="strecha / middlebury: number of query folds")
+    p.add_argument("--images", type=Path, help="custom: image folder")
+    p.add_argument("--reference", type=Path, help="custom: COLMAP model of the database images")
+    p.add_argument("--queries", type=Path, help="custom: query list with intrinsics")
+    p.add_argument("--gt", type=Path, help="ground-truth poses (results format) to evaluate against")
+    p.add_argument("--pairs-db", type=Path, help="pairs file for the database (replaces config pairs.db)")
+    p.add_argument("--pairs-loc", type=Path, help="pairs / retrieval file for the queries")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def check_device(device: str) -> None:
+    if device == "cuda":
+        import torch
+        if not torch.cuda.is_available():
+            raise config_mod.ConfigError("config key 'device' is 'cuda' but no CUDA GPU is available "
+                                         "(use --set device=cpu)")
+
+
+def matcher_tag(conf: dict) -> str:
+    return f"{conf['matcher']['name']}-{config_hash(conf['matcher'])[:8]}"
+
+
+def feature_tag(conf: dict) -> str:
+    e = conf["extract"]
+    return f"feats-sift-n{e['max_keypoints']}-r{e['resize_max']}-{config_hash(e)[:8]}"
+
+
+def db_pairs(split: Split, conf: dict, out: Path) -> Path:
+    c = conf["pairs"]["db"]
+    method = c["method"]
+    if split.pairs_db is not None or method == "file":
+        source = split.pairs_db or c["file"]
+        if source is None:
+            raise config_mod.ConfigError("config key 'pairs.db.method' is 'file' but 'pairs.db.file' is not set")
+        return pairs.from_file(out / "pairs-db.txt", Path(source))
+    if method == "auto":
+        method = "exhaustive" if len(split.db_names) <= EXHAUSTIVE_MAX_DB else "poses"
+    if method == "exhaustive":
+        return pairs.exhaustive(out / "pairs-db.txt", split.db_names)
+    if method == "covisibility":
+        return pairs.from_covisibility(out / f"pairs-db-covis{c['num_matched']}.txt", split.reference_model,
+                                       c["num_matched"])
+    return pairs.from_poses(out / f"pairs-db-poses{c['num_matched']}.txt", split.reference_model, c["num_matched"])
+
+
+def loc_pairs(split: Split, conf: dict, out: Path) -> Path:
+    c = conf["pairs"]["loc"]
+    qnames = [q for q, _ in split.queries]
+    source = split.pairs_loc or c["file"]
+    if c["method"] == "file" or (c["method"] == "auto" and source is not None):
+        if source is None:
+            raise config_mod.ConfigError("config key 'pairs.loc.method' is 'file' but 'pairs.loc.file' is not set")
+        return pairs.from_file(out / f"pairs-loc-top{c['num_matched']}.txt", Path(source), qnames, c["num_matched"])
+    return pairs.exhaustive(out / "pairs-loc.txt", qnames, split.db_names)
+
+
+def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, skip_unreadable: bool,
+              timings: dict) -> dict:
+    """All stages of one split; returns its manifest entries."""
+    out.mkdir(parents=True, exist_ok=True)
+    scene = split.extra.get("scene", split.name.split("/")[0])
+    features = root / scene / f"{feature_tag(conf)}.h5" if scene != split.name else out / f"{feature_tag(conf)}.h5"
+    tag = matcher_tag(conf)
+
+    def timed(stage, fn, *args, **kwargs):
+        start = time.perf_counter()
+        result = fn(*args, **kwargs)
+        timings[f"{split.name}/{stage}" if split.name else stage] = round(time.perf_counter() - start, 3)
+        return result
+
+    names = split.db_names + [q for q, _ in split.queries]
+    timed("extract", extract.main, conf["extract"], split.image_dir, features, names, overwrite, skip_unreadable)
+    skipped = features.with_name(features.stem + "_skipped.txt")
+    if skipped.exists():
+        bad = set(skipped.read_text().split())
+        split.db_names = [n for n in split.db_names if n not in bad]
+        split.queries = [(q, c) for q, c in split.queries if q not in bad]
+    pairs_db = timed("pairs_db", db_pairs, split, conf, out)
+    intrinsics = split.intrinsics()
+    matches_db = timed("match_db", match.main, conf["matcher"], pairs_db, features,
+                       out / f"matches-db-{tag}.h5", overwrite, intrinsics, conf["device"])
+    sfm = timed("triangulate", triangulate.main, out / f"sfm-{tag}", split.reference_model, split.image_dir,
+                pairs_db, features, matches_db, conf["triangulation"], overwrite)
+    pairs_q = timed("pairs_loc", loc_pairs, split, conf, out)
+    matches_loc = timed("match_loc", match.main, conf["matcher"], pairs_q, features,
+                        out / f"matches-loc-{tag}.h5", overwrite, intrinsics, conf["device"])
+    results = timed("localize", localization.main, sfm, split.queries, pairs_q, features, matches_loc,
+                    out / "results.txt", conf["localization"], overwrite)
+    entry = {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
+             "pairs_loc": str(pairs_q), "matches_loc": str(matches_loc), "sfm": str(sfm), "results": str(results),
+             "log": str(localization.log_path(results))}
+    return entry
+
+
+def versions() -> dict:
+    import cv2
+    import h5py
+    import pycolmap
+    import torch
+    return {"loc_pipeline": __version__, "python": platform.python_version(), "torch": torch.__version__,
+            "pycolmap": pycolmap.__version__, "opencv": cv2.__version__, "h5py": h5py.__version__,
+            "numpy": np.__version__, "platform": platform.platform()}
+
+
+def run(args: argparse.Namespace) -> dict:
+    conf = config_mod.load(args.config, args.overrides, args.matcher)
+    dataset = args.dataset or conf.get("dataset") or "synthetic"
+    check_device(conf["device"])
+    out = Path(args.outputs or Path("outputs") / dataset / conf["matcher"]["name"])
+    out.mkdir(parents=True, exist_ok=True)
+    options = {"seed": args.seed, "folds": args.folds, "images": args.images, "reference": args.reference,
+               "queries": args.queries, "gt": args.gt, "pairs_db": args.pairs_db, "pairs_loc": args.pairs_loc}
+    start = time.perf_counter()
+    splits = datasets.prepare(dataset, out / "derived", args.data_dir, **options)
+    timings = {"prepare_dataset": round(time.perf_counter() - start, 3)}
+    entries, evaluations, tables = {}, {}, []
+    all_errors, all_conditions = {}, {}
+    for split in splits:
+        if args.pairs_db:
+            split.pairs_db = args.pairs_db
+        if args.pairs_loc:
+            split.pairs_loc = args.pairs_loc
+        if args.gt and split.gt is None:
+            split.gt = read_poses(args.gt)
+        thr = evaluate.resolve_thresholds(conf["evaluation"]["thresholds"], split.thresholds)
+        split_out = out if len(splits) == 1 else out / split.name
+        entries[split.name] = run_split(split, conf, split_out, out, args.overwrite, args.skip_unreadable, timings)
+        if split.gt:
+            ev = evaluate.main(Path(entries[split.name]["results"]), split.gt, split.conditions, thr,
+                               split_out / "errors.csv")
+            evaluations[split.name] = ev["summary"]
+            for q, e in ev["per_query"].items():
+                all_errors[f"{split.name}:{q}"] = e
+                all_conditions[f"{split.name}:{q}"] = split.conditions.get(q, "all")
+            if len(splits) > 1:
+                tables.append(evaluate.format_table(ev["summary"], thr, split.name))
+    manifest = {"dataset": dataset, "config": conf, "versions": versions(), "timings_s": timings,
+                "command": " ".join(sys.argv)}
+    if len(splits) == 1:
+        manifest.update(next(iter(entries.values())))
+    else:
+        for key in next(iter(entries.values())):
+            manifest[key] = {name: e[key] for name, e in entries.items()}
+        if all_errors:
+            pooled = evaluate.summarize(all_errors, all_conditions, thr)
+            evaluations["pooled"] = pooled
+            tables.append(evaluate.format_table(pooled, thr, f"all {len(splits)} splits pooled"))
+    if evaluations:
+        manifest["evaluation"] = {"thresholds": [list(t) for t in thr], "summary": evaluations}
+        if len(splits) == 1:
+            tables.append(evaluate.format_table(next(iter(evaluations.values())), thr,
+                                                f"{dataset} · {conf['matcher']['name']}"))
+    atomic_write_json(out / "manifest.json", manifest)
+    if tables:
+        atomic_write_text(out / "table.md", "\n\n".join(tables) + "\n")
+        print("\n\n".join(tables))
+    else:
+        print(f"No ground truth for {dataset}: poses written to {out}/results.txt")
+    print(f"\nmanifest: {out / 'manifest.json'}")
+    return manifest
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    try:
+        run(args)
+    except (FileNotFoundError, ValueError, KeyError, RuntimeError) as err:
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"error: {message}", file=sys.stderr)
+        if args.verbose:
+            raise
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

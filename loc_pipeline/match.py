@@ -1,0 +1,141 @@
+"""Stage 3: run a registered matcher over a pairs file into hloc's matches.h5 layout.
+
+Key ``names_to_pair(name0, name1)`` (``/`` separator, nested groups); ``matches0`` (N0,) int32 with -1 for
+unmatched and ``matching_scores0`` (N0,) float32. Readers also accept hloc's legacy ``_`` keys. Resumes by
+skipping pairs already stored (in either order).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import matchers
+
+from .h5store import H5Writer
+from .io import FormatError, list_h5_names, names_to_pair, names_to_pair_old, open_h5, read_pairs
+
+logger = logging.getLogger("loc_pipeline")
+
+
+class PairsError(ValueError):
+    """A pairs file that cannot be matched: empty, or naming images absent from the features."""
+
+
+def unique_pairs(pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Pairs without self-pairs, duplicates and reversed duplicates, in first-seen order."""
+    seen: set[tuple[str, str]] = set()
+    out = []
+    for a, b in pairs:
+        if a == b or (a, b) in seen or (b, a) in seen:
+            continue
+        seen.add((a, b))
+        out.append((a, b))
+    return out
+
+
+def stored_pair_keys(done: set[str], a: str, b: str) -> bool:
+    return any(k in done for k in (names_to_pair(a, b), names_to_pair(b, a),
+                                   names_to_pair_old(a, b), names_to_pair_old(b, a)))
+
+
+class FeatureCache:
+    """Reads per-image features as matcher inputs (hloc's FeaturePairsDataset), keeping recent images."""
+
+    def __init__(self, path: Path, size: int = 128):
+        self.path = Path(path)
+        self.file = open_h5(self.path)
+        self.size = size
+        self.cache: OrderedDict[str, dict[str, torch.Tensor]] = OrderedDict()
+
+    def __call__(self, name: str) -> dict[str, torch.Tensor]:
+        if name in self.cache:
+            self.cache.move_to_end(name)
+            return self.cache[name]
+        group = self.file[name]
+        feats = {k: torch.from_numpy(np.asarray(group[k][()], dtype=np.float32))[None] for k in group.keys()}
+        if not torch.isfinite(feats["keypoints"]).all():
+            raise FormatError(f"{self.path}: image '{name}' has NaN or infinite keypoints")
+        self.cache[name] = feats
+        if len(self.cache) > self.size:
+            self.cache.popitem(last=False)
+        return feats
+
+    def close(self):
+        self.file.close()
+
+
+def pair_inputs(f0: dict, f1: dict, K0: np.ndarray | None = None, K1: np.ndarray | None = None) -> dict:
+    """The dict a matcher receives for one pair, as hloc's match stage builds it (+ optional K0/K1)."""
+    data = {k + "0": v for k, v in f0.items()}
+    data.update({k + "1": v for k, v in f1.items()})
+    for i in "01":
+        w, h = (int(x) for x in data[f"image_size{i}"][0])
+        data[f"image{i}"] = torch.empty(1).expand(1, 1, h, w)
+    if K0 is not None and K1 is not None:
+        data["K0"] = torch.as_tensor(K0, dtype=torch.float32)[None]
+        data["K1"] = torch.as_tensor(K1, dtype=torch.float32)[None]
+    return data
+
+
+def check_names(pairs: list[tuple[str, str]], feature_names: set[str], pairs_path: Path, features: Path) -> None:
+    missing = sorted({n for p in pairs for n in p if n not in feature_names})
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise PairsError(f"{pairs_path}: {len(missing)} image(s) have no features in {features}: {shown}")
+
+
+def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overwrite: bool = False,
+         intrinsics: dict[str, np.ndarray] | None = None, device: str = "cpu") -> Path:
+    """Match every pair of ``pairs_path`` with the matcher ``conf`` (``{'name': ..., **params}``)."""
+    conf = dict(conf)
+    name = conf.pop("name")
+    model = matchers.get(name)(conf).eval().to(device)
+    pairs = unique_pairs(read_pairs(pairs_path))
+    if not pairs:
+        raise PairsError(f"{pairs_path}: no pairs to match (empty file?)")
+    check_names(pairs, set(list_h5_names(features)), Path(pairs_path), Path(features))
+    writer = H5Writer(matches_path, {"matcher": {"name": name, **model.conf}}, "matches", overwrite=overwrite)
+    todo = [p for p in pairs if not stored_pair_keys(writer.done, *p)]
+    cache = FeatureCache(features)
+    n_matches = 0
+    try:
+        for a, b in tqdm(todo, desc=f"match ({name})", unit="pair", disable=not todo):
+            K0 = intrinsics.get(a) if intrinsics else None
+            K1 = intrinsics.get(b) if intrinsics else None
+            data = pair_inputs(cache(a), cache(b), K0, K1)
+            data = {k: (v.to(device) if not k.startswith("image") else v) for k, v in data.items()}
+            with torch.no_grad():
+                pred = model(data)
+            m0 = pred["matches0"][0].cpu().numpy().astype(np.int32)
+            s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
+            n_matches += int((m0 > -1).sum())
+            writer.add(names_to_pair(a, b), {"matches0": m0, "matching_scores0": s0})
+    finally:
+        writer.flush()
+        cache.close()
+    writer.finalize()
+    logger.info("match (%s): %d pairs (%d new, %d already done), %.1f matches per new pair -> %s", name,
+                len(pairs), len(todo), len(pairs) - len(todo), n_matches / max(len(todo), 1), matches_path)
+    return Path(matches_path)
+
+
+def _cli() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=Path, required=True)
+    parser.add_argument("--features", type=Path, required=True)
+    parser.add_argument("--matches", type=Path, required=True)
+    parser.add_argument("--matcher", default="nearest_neighbor")
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    main({"name": args.matcher}, args.pairs, args.features, args.matches, args.overwrite)
+
+
+if __name__ == "__main__":
+    _cli()
