@@ -1,0 +1,174 @@
+"""OANet-format correspondence dumps: hdf5 read/write, a torch Dataset and a subsampling collate.
+
+The layout is the one CNe/OANet/CLNet/LeCoT share (spec §6): top-level groups ``xs, ys, Rs, ts, ratios, mutuals,
+cx1s, cy1s, cx2s, cy2s, f1s, f2s``, each holding one float32 dataset per pair named ``"0", "1", ...``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import cv2
+import h5py
+import numpy as np
+import torch
+
+KEYS = ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
+SHAPES = {
+    "xs": lambda n: (1, n, 4),
+    "ys": lambda n: (n, 1),
+    "Rs": lambda n: (3, 3),
+    "ts": lambda n: (3, 1),
+    "ratios": lambda n: (n,),
+    "mutuals": lambda n: (n,),
+    "cx1s": lambda n: (1,),
+    "cy1s": lambda n: (1,),
+    "cx2s": lambda n: (1,),
+    "cy2s": lambda n: (1,),
+    "f1s": lambda n: (1, 2),
+    "f2s": lambda n: (1, 2),
+}
+
+
+def skew(t: np.ndarray) -> np.ndarray:
+    """[t]_x of a 3-vector."""
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def essential_np(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """E = [t]_x R, unit Frobenius norm."""
+    E = skew(t) @ np.asarray(R, dtype=np.float64).reshape(3, 3)
+    return E / max(np.linalg.norm(E), 1e-12)
+
+
+def episym_np(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Symmetric epipolar distance (spec §1.3) of normalized points x1, x2 (N,2) under E."""
+    n = len(x1)
+    x1h = np.concatenate([x1, np.ones((n, 1))], 1).astype(np.float64)
+    x2h = np.concatenate([x2, np.ones((n, 1))], 1).astype(np.float64)
+    Ex1 = x1h @ E.T
+    Etx2 = x2h @ E
+    num = np.sum(x2h * Ex1, 1) ** 2
+    return num * (1.0 / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + 1e-15) + 1.0 / (Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2 + 1e-15))
+
+
+def _check_pair(pair: dict) -> dict:
+    n = np.asarray(pair["xs"]).reshape(-1, 4).shape[0]
+    out = {}
+    for key in KEYS:
+        if key not in pair:
+            raise KeyError(f"pair is missing '{key}'")
+        out[key] = np.asarray(pair[key], dtype=np.float32).reshape(SHAPES[key](n))
+    return out
+
+
+def write_pairs(path: str | Path, pairs: Iterable[dict], start: int = 0) -> int:
+    """Write pairs (dicts with the 12 keys) to an OANet hdf5 file; returns the number written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mode = "a" if start else "w"
+    count = 0
+    with h5py.File(path, mode) as f:
+        groups = {k: (f[k] if k in f else f.create_group(k)) for k in KEYS}
+        for i, pair in enumerate(pairs, start):
+            pair = _check_pair(pair)
+            for key in KEYS:
+                groups[key].create_dataset(str(i), data=pair[key])
+            count += 1
+    return count
+
+
+def num_pairs(path: str | Path) -> int:
+    with h5py.File(path, "r") as f:
+        return len(f["xs"])
+
+
+def read_pair(f: h5py.File, idx: int) -> dict:
+    """One pair of an open OANet hdf5 file as float32 arrays (missing optional groups filled)."""
+    name = str(idx)
+    out = {}
+    for key in KEYS:
+        if key in f and name in f[key]:
+            out[key] = np.asarray(f[key][name], dtype=np.float32)
+    n = out["xs"].reshape(-1, 4).shape[0]
+    out.setdefault("ratios", np.zeros(n, np.float32))
+    out.setdefault("mutuals", np.zeros(n, np.float32))
+    return out
+
+
+def read_pairs(path: str | Path) -> list[dict]:
+    with h5py.File(path, "r") as f:
+        return [read_pair(f, i) for i in range(len(f["xs"]))]
+
+
+GRID = np.stack(np.meshgrid(np.arange(-1, 1, 0.1), np.arange(-1, 1, 0.1)), -1).reshape(-1, 2)
+
+
+def virtual_correspondences(E: np.ndarray) -> np.ndarray:
+    """400 points corrected onto the GT epipolar geometry by cv2.correctMatches (spec §1.5): (400, 4)."""
+    pts = GRID.reshape(1, -1, 2).astype(np.float64)
+    try:
+        p1, p2 = cv2.correctMatches(np.asarray(E, np.float64).reshape(3, 3), pts, pts)
+        virt = np.concatenate([p1.reshape(-1, 2), p2.reshape(-1, 2)], 1)
+        if not np.all(np.isfinite(virt)):
+            raise cv2.error("non-finite corrected points")
+    except cv2.error:
+        virt = np.concatenate([GRID, GRID], 1)
+    return virt.astype(np.float32)
+
+
+class CorrespondenceDataset(torch.utils.data.Dataset):
+    """Pairs of an OANet hdf5 dump, loaded into memory; optional virtual correspondences per item."""
+
+    def __init__(self, path: str | Path, virtual: bool = True, max_pairs: int | None = None):
+        self.path = Path(path)
+        self.pairs = read_pairs(self.path)
+        if max_pairs is not None:
+            self.pairs = self.pairs[:max_pairs]
+        self.virtual = virtual
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def __getitem__(self, idx: int) -> dict:
+        p = self.pairs[idx]
+        xs = p["xs"].reshape(-1, 4)
+        item = {
+            "xs": xs,
+            "ys": p["ys"].reshape(-1),
+            "R": p["Rs"].reshape(3, 3),
+            "t": p["ts"].reshape(3),
+            "sides": np.stack([p["ratios"].reshape(-1), p["mutuals"].reshape(-1)], 1),
+        }
+        if self.virtual:
+            item["virt"] = virtual_correspondences(essential_np(item["R"], item["t"]))
+        return item
+
+
+def collate(items: Sequence[dict], num_corr: int | None = None, rng: np.random.Generator | None = None) -> dict:
+    """Stack a batch, subsampling every pair to a common N without replacement.
+
+    N is the smallest count in the batch (OANet collate), capped by ``num_corr`` when given.
+    """
+    rng = rng if rng is not None else np.random.default_rng()
+    n = min(len(it["xs"]) for it in items)
+    if num_corr:
+        n = min(n, int(num_corr))
+    out: dict = {"xs": [], "ys": [], "sides": []}
+    for it in items:
+        m = len(it["xs"])
+        sel = np.sort(rng.choice(m, n, replace=False)) if m > n else np.arange(m)
+        out["xs"].append(it["xs"][sel])
+        out["ys"].append(it["ys"][sel])
+        out["sides"].append(it["sides"][sel])
+    batch = {
+        "xs": torch.from_numpy(np.stack(out["xs"])[:, None].astype(np.float32)),
+        "ys": torch.from_numpy(np.stack(out["ys"]).astype(np.float32)),
+        "sides": torch.from_numpy(np.stack(out["sides"]).astype(np.float32)),
+        "R": torch.from_numpy(np.stack([it["R"] for it in items]).astype(np.float32)),
+        "t": torch.from_numpy(np.stack([it["t"] for it in items]).astype(np.float32)),
+    }
+    if all("virt" in it for it in items):
+        batch["virt"] = torch.from_numpy(np.stack([it["virt"] for it in items]).astype(np.float32))
+    return batch

@@ -1,0 +1,165 @@
+"""Evaluate pruners and baselines on an OANet-format dump by the OANet protocol (spec §6).
+
+``python -m matchers.training.evaluate --model lecot oanet cne --data castle.h5`` prints one markdown row per
+method: precision/recall/F-score against ``ys < 1e-4`` and mAP5°/mAP20° with and without RANSAC, plus the
+baselines NN + RANSAC and NN-ratio(0.8) + RANSAC in the same run.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from . import metrics
+from .data import read_pairs
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+MODELS = ("lecot", "oanet", "cne")
+
+
+def build_model(name: str) -> torch.nn.Module:
+    """A fresh network by name (OANet without side channels, as trained here)."""
+    from matchers.nets import CNeNet, LeCoTNet, OANetNet
+
+    if name == "lecot":
+        return LeCoTNet()
+    if name == "oanet":
+        return OANetNet(side_channels=0)
+    if name == "cne":
+        return CNeNet()
+    raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
+
+
+def load_model(name: str, weights: str | Path | None = None) -> torch.nn.Module:
+    """Load bundled fp16 weights (``matchers/weights/<name>.pth``) or a training checkpoint, as float32."""
+    path = Path(weights) if weights else WEIGHTS_DIR / f"{name}.pth"
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else ckpt
+    state = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in state.items()}
+    from matchers.nets import CNeNet, LeCoTNet, OANetNet
+
+    if name == "lecot":
+        net = LeCoTNet.load_official({"state_dict": state})
+    elif name == "oanet":
+        net = OANetNet.load_official({"state_dict": state})
+    elif name == "cne":
+        net = CNeNet()
+        net.load_state_dict(state, strict=True)
+    else:
+        raise ValueError(f"unknown model '{name}'")
+    return net.eval()
+
+
+@torch.no_grad()
+def predict(net: torch.nn.Module, name: str, xs: np.ndarray) -> dict:
+    """Run one pair (N,4): inlier mask by the official rule, ê, and scores for the non-RANSAC decomposition."""
+    x = torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None]
+    out = net(x)
+    E = out["essential"][0].double().numpy()
+    if name == "lecot":
+        res = out["residuals"][0].double().numpy()
+        return {"mask": res < metrics.OBJ_GEOD_TH, "ransac_mask": res < min(metrics.OBJ_GEOD_TH, float(res.max())),
+                "E": E, "scores": res, "ascending": True}
+    logit = out["logits"][-1][0].double().numpy()
+    return {"mask": logit > 0, "ransac_mask": logit >= max(0.0, float(logit.min())), "E": E,
+            "scores": logit, "ascending": False}
+
+
+def evaluate_model(net, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
+                   rng: np.random.Generator | None = None) -> list[dict]:
+    """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC) of one network."""
+    rows = []
+    for p in pairs:
+        xs = p["xs"].reshape(-1, 4)
+        ys = p["ys"].reshape(-1)
+        if max_corr and len(xs) > max_corr:
+            sel = np.sort((rng or np.random.default_rng(0)).choice(len(xs), max_corr, replace=False))
+            xs, ys = xs[sel], ys[sel]
+        pr = predict(net, name, xs)
+        prec, rec = metrics.precision_recall(pr["mask"], ys)
+        row = {"prec": prec, "rec": rec}
+        dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
+        eq, et = metrics.eval_nondecompose(xs[:, :2], xs[:, 2:], pr["E"], dR, dt, pr["scores"], pr["ascending"])
+        row.update(err_q_noransac=eq, err_t_noransac=et)
+        if ransac:
+            m = pr.get("ransac_mask", pr["mask"])
+            eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=m)
+            row.update(err_q_ransac=eq, err_t_ransac=et)
+        rows.append(row)
+    return rows
+
+
+def evaluate_baseline(pairs: list[dict], ratio: float | None = None) -> list[dict]:
+    """NN (+ ratio test) + RANSAC rows; the mask is all correspondences or ``ratio d1/d2 < ratio``."""
+    rows = []
+    for p in pairs:
+        xs = p["xs"].reshape(-1, 4)
+        ys = p["ys"].reshape(-1)
+        mask = np.ones(len(xs), bool) if ratio is None else p["ratios"].reshape(-1) < ratio
+        prec, rec = metrics.precision_recall(mask, ys)
+        eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask)
+        rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et})
+    return rows
+
+
+def markdown_table(results: list[tuple[str, dict]], num_pairs: int) -> str:
+    """Markdown table of summarize() results; '—' where a metric does not apply."""
+    head = ("| method | precision | recall | F-score | mAP5° RANSAC | mAP20° RANSAC | mAP5° no RANSAC | "
+            "mAP20° no RANSAC |\n|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for name, s in results:
+        def f(k):
+            return f"{100 * s[k]:.2f}" if k in s else "—"
+        lines.append(f"| {name} | {f('precision')} | {f('recall')} | {f('fscore')} | {f('mAP5_ransac')} | "
+                     f"{f('mAP20_ransac')} | {f('mAP5_noransac')} | {f('mAP20_noransac')} |")
+    lines.append(f"\n{num_pairs} pairs; values in %.")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", nargs="*", default=list(MODELS), help="lecot, oanet, cne (several allowed)")
+    p.add_argument("--weights", nargs="*", default=None, help="one path per --model (default: bundled)")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--max-pairs", type=int, default=None)
+    p.add_argument("--no-baselines", action="store_true")
+    p.add_argument("--no-ransac", action="store_true")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0, help="cv2 RNG seed for RANSAC")
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    if a.weights and len(a.weights) != len(a.model):
+        p.error("give one --weights path per --model")
+    pairs = read_pairs(a.data)
+    if a.max_pairs:
+        pairs = pairs[: a.max_pairs]
+    results = []
+    for i, name in enumerate(a.model):
+        w = a.weights[i] if a.weights else None
+        try:
+            net = load_model(name, w)
+        except FileNotFoundError as e:
+            print(f"skipping {name}: {e}", file=sys.stderr)
+            continue
+        cv2.setRNGSeed(a.seed)
+        t0 = time.time()
+        rows = evaluate_model(net, name, pairs, ransac=not a.no_ransac)
+        print(f"{name}: {time.time() - t0:.1f} s", file=sys.stderr)
+        results.append((name, metrics.summarize(rows)))
+    if not a.no_baselines:
+        cv2.setRNGSeed(a.seed)
+        results.append(("NN + RANSAC", metrics.summarize(evaluate_baseline(pairs))))
+        cv2.setRNGSeed(a.seed)
+        results.append(("NN-ratio(0.8) + RANSAC", metrics.summarize(evaluate_baseline(pairs, 0.8))))
+    print(markdown_table(results, len(pairs)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

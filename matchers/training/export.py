@@ -1,0 +1,42 @@
+"""Export a training checkpoint as a small bundled weight file: {'state_dict': fp16 tensors, 'meta': {...}}.
+
+``python -m matchers.training.export --model lecot --ckpt runs/lecot/model_best.pth --out matchers/weights/lecot.pth``.
+Casting back to float32 and calling ``load_official`` (or ``load_state_dict`` for CNe) restores the net.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+
+def export(ckpt_path: str | Path, out: str | Path, meta: dict | None = None) -> dict:
+    """Write the fp16 state_dict of a checkpoint (integer buffers kept as they are); returns the meta."""
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    state = ck["state_dict"]
+    half = {k: (v.half() if v.is_floating_point() else v).clone() for k, v in state.items()}
+    info = {"iteration": int(ck.get("iteration", ck.get("epoch", 0))), "best_acc": float(ck.get("best_acc", -1)),
+            "dtype": "float16", "train_args": ck.get("args", {})}
+    info.update(meta or {})
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"state_dict": half, "meta": info}, out)
+    return info
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", required=True, choices=["lecot", "oanet", "cne"])
+    p.add_argument("--ckpt", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--meta", type=str, default="{}", help="extra JSON merged into meta")
+    a = p.parse_args(argv)
+    info = export(a.ckpt, a.out, {"model": a.model, **json.loads(a.meta)})
+    print(json.dumps({k: v for k, v in info.items() if k != "train_args"}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,149 @@
+"""OANet/CNe evaluation protocol (spec §6): pose errors, RANSAC and non-RANSAC decomposition, mAP, P/R/F.
+
+Every OpenCV call is guarded: a failure counts as a failed pair (err_q = π, err_t = π/2), because OpenCV 5's
+``findEssentialMat`` raises on degenerate samples where OpenCV 4 returned None.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+OBJ_GEOD_TH = 1e-4
+FAIL = (np.pi, np.pi / 2)
+THS = np.arange(7) * 5
+
+
+def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (eigenvector method, as in transformations.py)."""
+    M = np.asarray(R, dtype=np.float64)[:3, :3]
+    m00, m01, m02 = M[0]
+    m10, m11, m12 = M[1]
+    m20, m21, m22 = M[2]
+    K = np.array([
+        [m00 - m11 - m22, 0.0, 0.0, 0.0],
+        [m01 + m10, m11 - m00 - m22, 0.0, 0.0],
+        [m02 + m20, m12 + m21, m22 - m00 - m11, 0.0],
+        [m21 - m12, m02 - m20, m10 - m01, m00 + m11 + m22],
+    ]) / 3.0
+    w, V = np.linalg.eigh(K)
+    q = V[[3, 0, 1, 2], np.argmax(w)]
+    if q[0] < 0.0:
+        q = -q
+    return q
+
+
+def evaluate_R_t(R_gt, t_gt, R, t, eps: float = 1e-15) -> tuple[float, float]:
+    """err_q = arccos(1 - 2 max(eps, 1 - (q̂·q)²)), err_t = arccos(sqrt(1 - max(eps, 1 - (t̂·t)²))), radians."""
+    t = np.asarray(t, np.float64).flatten()
+    t_gt = np.asarray(t_gt, np.float64).flatten()
+    q_gt = quaternion_from_matrix(R_gt)
+    q = quaternion_from_matrix(R)
+    q = q / (np.linalg.norm(q) + eps)
+    q_gt = q_gt / (np.linalg.norm(q_gt) + eps)
+    loss_q = np.maximum(eps, 1.0 - np.sum(q * q_gt) ** 2)
+    err_q = float(np.arccos(np.clip(1 - 2 * loss_q, -1.0, 1.0)))
+    t = t / (np.linalg.norm(t) + eps)
+    t_gt = t_gt / (np.linalg.norm(t_gt) + eps)
+    loss_t = np.maximum(eps, 1.0 - np.sum(t * t_gt) ** 2)
+    err_t = float(np.arccos(np.clip(np.sqrt(1 - loss_t), -1.0, 1.0)))
+    if not (np.isfinite(err_q) and np.isfinite(err_t)):
+        return FAIL
+    return err_q, err_t
+
+
+def _recover_pose(E, p1, p2, mask=None):
+    try:
+        if mask is None:
+            n, R, t, m = cv2.recoverPose(np.ascontiguousarray(E, np.float64), p1, p2)
+        else:
+            n, R, t, m = cv2.recoverPose(np.ascontiguousarray(E, np.float64), p1, p2, mask=mask.copy())
+        return int(n), R, t
+    except cv2.error:
+        return 0, None, None
+
+
+def find_essential(p1: np.ndarray, p2: np.ndarray, threshold: float = 1e-3, prob: float = 0.999):
+    """cv2.findEssentialMat on normalized points (K = I, RANSAC); (E stack, mask) or (None, None)."""
+    try:
+        E, mask = cv2.findEssentialMat(p1, p2, np.eye(3), method=cv2.RANSAC, prob=prob, threshold=threshold)
+    except cv2.error:
+        return None, None
+    if E is None or E.size == 0 or E.shape[0] % 3:
+        return None, None
+    return E, mask
+
+
+def eval_decompose(p1s, p2s, dR, dt, mask=None, threshold: float = 1e-3, prob: float = 0.999):
+    """RANSAC E on the masked points, recoverPose per 3×3 candidate keeping most inliers → (err_q, err_t)."""
+    p1s = np.ascontiguousarray(p1s, np.float64)
+    p2s = np.ascontiguousarray(p2s, np.float64)
+    if mask is not None:
+        p1s, p2s = p1s[mask], p2s[mask]
+    if len(p1s) < 5:
+        return FAIL
+    E, inl = find_essential(p1s, p2s, threshold, prob)
+    if E is None:
+        return FAIL
+    best, R, t = 0, None, None
+    for Ei in np.split(E, len(E) // 3):
+        n, Ri, ti = _recover_pose(Ei, p1s, p2s, inl)
+        if n > best:
+            best, R, t = n, Ri, ti
+    if R is None:
+        return FAIL
+    return evaluate_R_t(dR, dt, R, t)
+
+
+def eval_nondecompose(p1s, p2s, E_hat, dR, dt, scores, ascending: bool = False):
+    """recoverPose(ê) on the top 10 % by score (largest logits; smallest residuals when ``ascending``)."""
+    scores = np.asarray(scores, np.float64).reshape(-1)
+    num_top = max(1, len(scores) // 10)
+    if ascending:
+        mask = scores <= np.sort(scores)[min(num_top, len(scores) - 1)]
+    else:
+        mask = scores >= np.sort(scores)[::-1][min(num_top, len(scores) - 1)]
+    p1 = np.ascontiguousarray(p1s[mask], np.float64)
+    p2 = np.ascontiguousarray(p2s[mask], np.float64)
+    E_hat = np.asarray(E_hat, np.float64).reshape(3, 3)
+    if len(p1) < 5 or not np.all(np.isfinite(E_hat)):
+        return FAIL
+    n, R, t = _recover_pose(E_hat, p1, p2)
+    if R is None:
+        return FAIL
+    return evaluate_R_t(dR, dt, R, t)
+
+
+def pose_map(err_q, err_t) -> dict:
+    """mAP at 5..30° from per-pair errors (radians): cumulated histogram of max(err_q, err_t) over THS."""
+    err_q = np.asarray(err_q, np.float64)
+    err_t = np.asarray(err_t, np.float64)
+    if len(err_q) == 0:
+        return {f"mAP{int(th)}": 0.0 for th in THS[1:]}
+    hist, _ = np.histogram(np.maximum(err_q, err_t) * 180.0 / np.pi, THS)
+    acc = np.cumsum(hist.astype(np.float64) / len(err_q))
+    return {f"mAP{int(THS[i])}": float(np.mean(acc[:i])) for i in range(1, len(THS))}
+
+
+def precision_recall(pred: np.ndarray, ys: np.ndarray, th: float = OBJ_GEOD_TH) -> tuple[float, float]:
+    """Precision and recall of a predicted inlier mask against ``ys < th`` for one pair."""
+    pred = np.asarray(pred, bool).reshape(-1)
+    gt = np.asarray(ys).reshape(-1) < th
+    tp = float(np.sum(pred & gt))
+    prec = tp / max(float(pred.sum()), 1.0)
+    rec = tp / max(float(gt.sum()), 1.0)
+    return prec, rec
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Average per-pair P/R over pairs, F from the means, mAP5/mAP20 with and without RANSAC."""
+    out = {}
+    if rows and "prec" in rows[0]:
+        p = float(np.mean([r["prec"] for r in rows]))
+        r = float(np.mean([r["rec"] for r in rows]))
+        out.update(precision=p, recall=r, fscore=2 * p * r / max(p + r, 1e-12))
+    for kind in ("ransac", "noransac"):
+        if rows and f"err_q_{kind}" in rows[0]:
+            m = pose_map([x[f"err_q_{kind}"] for x in rows], [x[f"err_t_{kind}"] for x in rows])
+            out[f"mAP5_{kind}"] = m["mAP5"]
+            out[f"mAP20_{kind}"] = m["mAP20"]
+    return out

@@ -1,0 +1,136 @@
+"""Training stack: data format, losses falling, exact resume, the mAP protocol, bundled weights vs NN + RANSAC."""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from matchers.training import data as tdata
+from matchers.training import dump as tdump
+from matchers.training import metrics
+from matchers.training.train import parse_args, train
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+WEIGHTS = Path(__file__).resolve().parents[1] / "matchers" / "weights"
+
+
+@pytest.fixture(scope="module")
+def tiny_dump(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("dump") / "tiny.h5"
+    pairs = tdump.geometric_pairs(8, np.random.default_rng(3), n_corr=256)
+    tdata.write_pairs(path, pairs)
+    return path
+
+
+def _train(model, dump, out, iters, extra=()):
+    args = parse_args(["--model", model, "--train", str(dump), "--iters", str(iters), "--batch", "4",
+                       "--num-corr", "64", "--out", str(out), "--threads", "1", "--seed", "1", "--log-every", "1",
+                       "--val-every", "1000", "--save-every", "1000", "--geo-warmup", "5", "--no-progress", *extra])
+    return train(args)
+
+
+def test_oanet_format_roundtrip(tmp_path):
+    rng = np.random.default_rng(0)
+    pairs = tdump.geometric_pairs(3, rng, n_corr=100)
+    path = tmp_path / "pairs.h5"
+    assert tdata.write_pairs(path, pairs) == 3
+    with h5py.File(path, "r") as f:
+        assert sorted(f.keys()) == sorted(tdata.KEYS)
+        assert sorted(f["xs"].keys()) == ["0", "1", "2"]
+        assert f["xs"]["1"].shape == (1, 100, 4) and f["xs"]["1"].dtype == np.float32
+        assert f["ys"]["0"].shape == (100, 1) and f["Rs"]["0"].shape == (3, 3) and f["ts"]["0"].shape == (3, 1)
+        assert f["f1s"]["2"].shape == (1, 2) and f["cx1s"]["0"].shape == (1,)
+    back = tdata.read_pairs(path)
+    for a, b in zip(pairs, back):
+        for key in tdata.KEYS:
+            np.testing.assert_allclose(np.asarray(a[key], np.float32).reshape(-1), b[key].reshape(-1), rtol=1e-6)
+    item = tdata.CorrespondenceDataset(path)[0]
+    E = tdata.essential_np(item["R"], item["t"])
+    assert tdata.episym_np(item["virt"][:, :2], item["virt"][:, 2:], E).max() < 1e-8
+    batch = tdata.collate([tdata.CorrespondenceDataset(path)[i] for i in range(3)], 50, np.random.default_rng(0))
+    assert batch["xs"].shape == (3, 1, 50, 4) and batch["virt"].shape == (3, 400, 4)
+    rows = batch["xs"][0, 0].numpy()
+    assert len(np.unique(rows, axis=0)) == 50
+
+
+def test_training_loss_falls(tiny_dump, tmp_path):
+    _train("cne", tiny_dump, tmp_path, 20, ["--geo-warmup", "100000"])
+    with open(tmp_path / "log.csv") as f:
+        losses = [float(r["loss"]) for r in csv.DictReader(f) if r["loss"]]
+    assert len(losses) == 20
+    assert np.mean(losses[-5:]) < np.mean(losses[:5])
+    ck = torch.load(tmp_path / "checkpoint.pth", weights_only=False)
+    assert {"epoch", "state_dict", "best_acc", "optimizer", "scheduler", "rng", "iteration"} <= set(ck)
+
+
+@pytest.mark.parametrize("model", ["cne", "lecot"])
+def test_exact_resume(tiny_dump, tmp_path, model):
+    _train(model, tiny_dump, tmp_path / "full", 20)
+    _train(model, tiny_dump, tmp_path / "split", 20, ["--stop-at", "10"])
+    assert torch.load(tmp_path / "split" / "checkpoint.pth", weights_only=False)["iteration"] == 10
+    _train(model, tiny_dump, tmp_path / "split", 20, ["--resume", str(tmp_path / "split" / "checkpoint.pth")])
+    a = torch.load(tmp_path / "full" / "checkpoint.pth", weights_only=False)
+    b = torch.load(tmp_path / "split" / "checkpoint.pth", weights_only=False)
+    assert a["iteration"] == b["iteration"] == 20
+    for k, v in a["state_dict"].items():
+        assert torch.equal(v, b["state_dict"][k]), k
+
+
+def test_cuda_without_gpu_is_a_clear_error(tiny_dump, tmp_path):
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    with pytest.raises(SystemExit, match="no CUDA GPU"):
+        _train("cne", tiny_dump, tmp_path, 1, ["--device", "cuda"])
+
+
+def test_map_against_hand_made_errors():
+    deg = np.radians
+    err_q = deg(np.array([1, 4, 6, 3, 16, 22, 50, 180.0]))
+    err_t = deg(np.array([2, 1, 2, 11, 0, 1, 3, 90.0]))
+    m = metrics.pose_map(err_q, err_t)
+    assert m["mAP5"] == pytest.approx(2 / 8)
+    assert m["mAP10"] == pytest.approx((2 / 8 + 3 / 8) / 2)
+    assert m["mAP20"] == pytest.approx((2 + 3 + 4 + 5) / 8 / 4)
+    assert m["mAP30"] == pytest.approx((2 + 3 + 4 + 5 + 6 + 6) / 8 / 6)
+
+
+def test_pose_errors_and_failures():
+    import cv2
+
+    R = cv2.Rodrigues(np.array([0.0, 0.0, np.radians(10)]))[0]
+    eq, et = metrics.evaluate_R_t(np.eye(3), [1, 0, 0], R, [-np.cos(0.2), np.sin(0.2), 0])
+    assert np.degrees(eq) == pytest.approx(10, abs=1e-4)
+    assert et == pytest.approx(0.2, abs=1e-6)
+    pts = np.zeros((3, 2))
+    assert metrics.eval_decompose(pts, pts, np.eye(3), [1, 0, 0]) == metrics.FAIL
+    degenerate = np.zeros((50, 2))
+    eq, et = metrics.eval_decompose(degenerate, degenerate, np.eye(3), [1, 0, 0])
+    assert np.isfinite(eq) and np.isfinite(et)
+    assert metrics.eval_nondecompose(pts, pts, np.full((3, 3), np.nan), np.eye(3), [1, 0, 0], np.ones(3)) == metrics.FAIL
+
+
+def test_bundled_model_beats_nn_ransac():
+    castle = SHARED / "data" / "strecha" / "castle-P19"
+    if not castle.is_dir():
+        pytest.skip(f"real data not found at {castle} (the shared data folder is absent on this machine)")
+    bundled = [m for m in ("lecot", "oanet", "cne") if (WEIGHTS / f"{m}.pth").exists()]
+    if not bundled:
+        pytest.skip(f"no bundled weights in {WEIGHTS}")
+    import cv2
+    from matchers.training.evaluate import evaluate_baseline, evaluate_model, load_model
+
+    torch.set_num_threads(1)
+    views = tdump.load_strecha(castle)[:6]
+    pairs = tdump.dump_views(views, 60.0, 15, 2000, None, np.random.default_rng(0))
+    assert len(pairs) >= 6
+    cv2.setRNGSeed(0)
+    base = metrics.summarize(evaluate_baseline(pairs))["mAP20_ransac"]
+    scores = {}
+    for m in bundled:
+        cv2.setRNGSeed(0)
+        scores[m] = metrics.summarize(evaluate_model(load_model(m), m, pairs))["mAP20_ransac"]
+    assert max(scores.values()) > base, (scores, base)
