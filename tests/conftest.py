@@ -1,0 +1,22 @@
+"""Shared fixtures: the ../shared data beside the project (skipped with a message where absent)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+
+
+def shared_path(*parts: str) -> Path:
+    """A path under ../shared, or skip the test saying what is missing."""
+    path = SHARED.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"{path} not found: these tests need the project's ../shared/data folder beside the repo")
+    return path
+
+
+@pytest.fixture
+def strecha_dir() -> Path:
+    return shared_path("data", "strecha")

@@ -1,0 +1,61 @@
+"""Integration: the real stages on the Strecha scenes of ../shared/data, asserting on pose accuracy."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from loc_pipeline import extract, localization, localize, match, pairs, triangulate
+from loc_pipeline.datasets import strecha
+from loc_pipeline.io import read_poses
+
+from conftest import shared_path
+
+
+@pytest.fixture(scope="module")
+def strecha_run(tmp_path_factory):
+    data = shared_path("data", "strecha")
+    out = tmp_path_factory.mktemp("strecha")
+    code = localize.main(["--dataset", "strecha", "--data-dir", str(data), "--outputs", str(out)])
+    assert code == 0
+    return out, json.loads((out / "manifest.json").read_text())
+
+
+def test_strecha_three_scenes_three_folds_accuracy(strecha_run):
+    out, manifest = strecha_run
+    pooled = manifest["evaluation"]["summary"]["pooled"]["day"]
+    assert pooled["num_queries"] == 38
+    assert pooled["recall"][0] >= 95.0, pooled
+    assert set(manifest) >= {"features", "pairs_db", "matches_db", "pairs_loc", "matches_loc", "sfm", "results",
+                             "config", "versions", "timings_s"}
+    assert (out / "table.md").read_text().count("fold") == 9
+
+
+def test_triangulated_model_has_points_and_calibrated_geometries(strecha_run):
+    out, manifest = strecha_run
+    sfm = Path(manifest["sfm"]["fountain-P11/fold0"])
+    rec = pycolmap.Reconstruction(str(sfm))
+    assert rec.num_points3D() > 500
+    assert rec.compute_mean_reprojection_error() < 2.0
+    with pycolmap.Database.open(str(sfm / "database.db")) as db:
+        pair_ids, geometries = db.read_two_view_geometries()
+        assert len(geometries) > 0
+        assert all(g.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED for g in geometries)
+
+
+def test_query_without_matches_is_recorded_failed(tmp_path, strecha_run):
+    out, manifest = strecha_run
+    split = "fountain-P11/fold0"
+    features = Path(manifest["features"][split])
+    sfm = Path(manifest["sfm"][split])
+    rec = pycolmap.Reconstruction(str(sfm))
+    db_name = next(iter(rec.images.values())).name
+    query = "images/0000.jpg"
+    camera = pycolmap.Camera(model="PINHOLE", width=1536, height=1024, params=[1380, 1380, 768, 512])
+    pairs_path = pairs.exhaustive(tmp_path / "p.txt", [query], [db_name])
+    matches = match.main({"name": "nearest_neighbor", "distance_threshold": 1e-6}, pairs_path, features,
+                         tmp_path / "m.h5")
+    results = localization.main(sfm, [(query, camera)], pairs_path, features, matches, tmp_path / "r.txt")
+    assert read_poses(results) == {}
+    assert localization.read_log(results)[query]["success"] == "0"
