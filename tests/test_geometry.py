@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from matchers.nets.geometry import (
+    _eight_point_rows,
     episym,
     essential_from_pose,
     normalize_keypoints,
@@ -13,6 +14,15 @@ from matchers.nets.geometry import (
     skew,
     weighted_eight_point,
 )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def single_thread():
+    """Tiny tensors: threads only add contention on shared CPUs."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def random_rotation(gen: torch.Generator, dtype=torch.float64, max_angle: float = 0.5) -> torch.Tensor:
@@ -76,8 +86,6 @@ def test_eight_point_row_layout_matches_epipolar_constraint():
     E = torch.randn(3, 3, generator=gen, dtype=torch.float64)
     x1h = torch.cat([xs[0, :, :2], torch.ones(9, 1, dtype=torch.float64)], 1)
     x2h = torch.cat([xs[0, :, 2:], torch.ones(9, 1, dtype=torch.float64)], 1)
-    from matchers.nets.geometry import _eight_point_rows
-
     assert torch.allclose(_eight_point_rows(xs)[0] @ E.reshape(9), ((x2h @ E) * x1h).sum(-1))
 
 

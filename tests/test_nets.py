@@ -16,6 +16,15 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 KEYS_DIR = SHARED / "docs" / "checkpoint_keys"
 
 
+@pytest.fixture(autouse=True, scope="module")
+def single_thread():
+    """Tiny tensors: threads only add contention on shared CPUs."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def keys_file(name: str) -> Path:
     path = KEYS_DIR / name
     if not path.is_file():
