@@ -8,6 +8,8 @@ from __future__ import annotations
 import importlib
 import inspect
 import pkgutil
+import sys
+import types
 
 from .base import BaseModel, ConfigError
 
@@ -31,17 +33,35 @@ def get(name: str) -> type[BaseModel]:
 
 
 def register_with_hloc() -> bool:
-    """Expose our matchers to hloc's ``match_features.main`` (``model: {name: 'lecot'}``); False without hloc."""
+    """Make our pruners loadable by hloc: ``match_features.main({'model': {'name': 'lecot'}, ...})``.
+
+    hloc's ``dynamic_load`` wants a module ``hloc.matchers.<name>`` defining one subclass of *its*
+    BaseModel, so each pruner gets a thin adapter there that wraps our class. Returns False without hloc.
+    """
     try:
         import hloc.matchers as hloc_matchers
+        from hloc.utils.base_model import BaseModel as HlocBaseModel
     except ImportError:
         return False
-    import sys
     for name in available():
-        module = importlib.import_module(f"{__name__}.{name}")
-        key = f"{hloc_matchers.__name__}.{name}"
-        if key not in sys.modules or name not in {"nearest_neighbor"}:
-            sys.modules.setdefault(key, module)
+        module_name = f"{hloc_matchers.__name__}.{name}"
+        if name == "nearest_neighbor" or module_name in sys.modules:
+            continue
+        cls = get(name)
+        module = types.ModuleType(module_name, cls.__doc__)
+
+        def _init(self, conf, _cls=cls):
+            self.model = _cls(conf)
+
+        def _forward(self, data):
+            return self.model(data)
+
+        adapter = type(cls.__name__, (HlocBaseModel,), {
+            "__module__": module_name, "__doc__": cls.__doc__, "default_conf": dict(cls.default_conf),
+            "required_inputs": list(cls.required_inputs), "_init": _init, "_forward": _forward})
+        setattr(module, cls.__name__, adapter)
+        sys.modules[module_name] = module
+        setattr(hloc_matchers, name, module)
     return True
 
 

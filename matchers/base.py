@@ -50,13 +50,13 @@ class BaseModel(nn.Module, metaclass=ABCMeta):
         for key in self.required_inputs:
             if key not in data:
                 raise KeyError(f"{type(self).__name__} needs input '{key}'; got {sorted(data)}")
-        return self._forward(data)
+        with torch.no_grad():
+            return self._forward(data)
 
     @abstractmethod
     def _init(self, conf: dict) -> None:
         """Build the model from the merged conf."""
 
     @abstractmethod
-    @torch.no_grad()
     def _forward(self, data: dict) -> dict:
         """Return at least ``matches0`` (B, N0) int64 with -1 for unmatched and ``matching_scores0`` (B, N0)."""

@@ -1,0 +1,26 @@
+"""CNe (Yi et al., CVPR 2018): context-normalized ResNet classifier; inlier ⇔ logit > 0."""
+from __future__ import annotations
+
+import torch
+
+from .nets import CNeNet
+from .pruner import PRUNER_CONF, PrunerMatcher
+
+
+class CNe(PrunerMatcher):
+    default_conf = {**PRUNER_CONF, "inlier_threshold": 0.0}
+    weights_name = "cne"
+
+    def build_net(self, conf):
+        return CNeNet()
+
+    def load_net(self, path, conf):
+        net = CNeNet()
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = state.get("state_dict", state)
+        net.load_state_dict({k.removeprefix("module."): v.float() for k, v in state.items()})
+        return net
+
+    def decide(self, out):
+        logits = out["logits"][-1].float()
+        return logits > self.conf["inlier_threshold"], torch.sigmoid(logits)

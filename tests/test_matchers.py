@@ -1,0 +1,165 @@
+"""The pruning matchers behind hloc's contract: weights policy, degenerate sizes, batching, hloc bridge."""
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+import matchers
+from matchers.base import ConfigError
+from matchers.pruner import MissingWeightsError
+
+PRUNERS = ["lecot", "oanet", "cne"]
+
+
+def pair_data(n0, n1, batch=1, seed=0, size=(640.0, 480.0)):
+    g = torch.Generator().manual_seed(seed)
+    d0 = torch.nn.functional.normalize(torch.randn(batch, 128, n0, generator=g), dim=1)
+    d1 = torch.nn.functional.normalize(torch.randn(batch, 128, n1, generator=g), dim=1)
+    return {"keypoints0": torch.rand(batch, n0, 2, generator=g) * 400,
+            "keypoints1": torch.rand(batch, n1, 2, generator=g) * 400,
+            "descriptors0": d0, "descriptors1": d1,
+            "image_size0": torch.tensor([size] * batch), "image_size1": torch.tensor([size] * batch)}
+
+
+@pytest.fixture(scope="module")
+def random_models():
+    torch.manual_seed(0)
+    return {name: matchers.get(name)({"weights": "random"}).eval() for name in PRUNERS}
+
+
+def test_registry_has_all_matchers():
+    assert set(matchers.available()) >= {"nearest_neighbor", "lecot", "oanet", "cne"}
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+def test_missing_weights_refuse_to_run(name, tmp_path):
+    with pytest.raises(MissingWeightsError, match="random"):
+        matchers.get(name)({"weights": str(tmp_path / "nothing.pth")})
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+def test_unknown_key_is_refused(name):
+    with pytest.raises(ConfigError, match="valid keys"):
+        matchers.get(name)({"weights": "random", "inlier_thresh": 0.1})
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+@pytest.mark.parametrize("n0", [0, 1, 7, 8, 40])
+def test_small_inputs_give_valid_outputs(random_models, name, n0):
+    model = random_models[name]
+    out = model(pair_data(n0, 50))
+    m = out["matches0"]
+    assert m.shape == (1, n0) and m.dtype == torch.long
+    assert ((m >= -1) & (m < 50)).all()
+    assert out["matching_scores0"].shape == (1, n0)
+    assert ((out["matching_scores0"] >= 0) & (out["matching_scores0"] <= 1)).all()
+    if n0 < model.net.min_points:
+        assert (m == -1).all()
+
+
+def test_small_input_nn_fallback():
+    model = matchers.get("lecot")({"weights": "random", "small_input": "nn"}).eval()
+    out = model(pair_data(10, 50))
+    assert (out["matches0"] > -1).all()
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+def test_batched_equals_one_by_one(random_models, name):
+    model = random_models[name]
+    data = pair_data(96, 80, batch=3, seed=3)
+    batched = model(data)
+    for k in range(3):
+        single = model({key: v[k:k + 1] for key, v in data.items()})
+        torch.testing.assert_close(batched["matches0"][k], single["matches0"][0])
+        torch.testing.assert_close(batched["matching_scores0"][k], single["matching_scores0"][0], atol=5e-3, rtol=0)
+
+
+def test_intrinsics_are_used_when_given(random_models):
+    data = pair_data(64, 64)
+    assert random_models["oanet"](data)["normalization"] == "pseudo_intrinsics"
+    K = torch.tensor([[[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]])
+    assert random_models["oanet"]({**data, "K0": K, "K1": K})["normalization"] == "intrinsics"
+
+
+def test_ratio_prefilter_only_keeps_candidates_that_pass():
+    from matchers.pruner import candidates
+    model = matchers.get("oanet")({"weights": "random", "ratio_threshold": 0.8, "small_input": "nn"}).eval()
+    data = pair_data(60, 60, seed=5)
+    d0, d1 = data["descriptors0"].clone(), data["descriptors1"].clone()
+    d1[:, :, :30] = torch.nn.functional.normalize(d0[:, :, :30] + 0.05 * torch.randn(1, 128, 30), dim=1)
+    data.update(descriptors1=d1)
+    _, ratio, _ = candidates(d0, d1)
+    out = model(data)
+    assert (ratio[0][out["matches0"][0] > -1] <= 0.8).all()
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+def test_ransac_post_step_runs(name):
+    model = matchers.get(name)({"weights": "random", "ransac": "opencv"}).eval()
+    out = model(pair_data(64, 64))
+    assert out["matches0"].shape == (1, 64)
+
+
+HLOC_STANDIN = '''
+import inspect, sys
+from abc import ABCMeta, abstractmethod
+from copy import copy
+from torch import nn
+class BaseModel(nn.Module, metaclass=ABCMeta):
+    default_conf = {}
+    required_inputs = []
+    def __init__(self, conf):
+        super().__init__()
+        self.conf = conf = {**self.default_conf, **conf}
+        self.required_inputs = copy(self.required_inputs)
+        self._init(conf)
+    def forward(self, data):
+        for key in self.required_inputs:
+            assert key in data, key
+        return self._forward(data)
+    @abstractmethod
+    def _init(self, conf): ...
+    @abstractmethod
+    def _forward(self, data): ...
+def dynamic_load(root, model):
+    module_path = f"{root.__name__}.{model}"
+    module = __import__(module_path, fromlist=[""])
+    classes = inspect.getmembers(module, inspect.isclass)
+    classes = [c for c in classes if c[1].__module__ == module_path]
+    classes = [c for c in classes if issubclass(c[1], BaseModel)]
+    assert len(classes) == 1, classes
+    return classes[0][1]
+'''
+
+
+def test_register_with_hloc_loads_our_matchers_through_dynamic_load(tmp_path):
+    """With a minimal stand-in reproducing hloc's BaseModel and dynamic_load (hloc is not on PyPI)."""
+    pkg = tmp_path / "hloc"
+    (pkg / "utils").mkdir(parents=True)
+    (pkg / "matchers").mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "matchers" / "__init__.py").write_text("")
+    (pkg / "utils" / "__init__.py").write_text("")
+    (pkg / "utils" / "base_model.py").write_text(HLOC_STANDIN)
+    script = textwrap.dedent("""
+        import torch, matchers, hloc.matchers
+        from hloc.utils.base_model import dynamic_load
+        assert matchers.register_with_hloc()
+        Model = dynamic_load(hloc.matchers, "lecot")
+        model = Model({"name": "lecot", "weights": "random"}).eval()
+        g = torch.Generator().manual_seed(0)
+        d = torch.nn.functional.normalize(torch.randn(1, 128, 64, generator=g), dim=1)
+        out = model({"keypoints0": torch.rand(1, 64, 2) * 300, "keypoints1": torch.rand(1, 64, 2) * 300,
+                     "descriptors0": d, "descriptors1": d, "image_size0": torch.tensor([[640., 480.]]),
+                     "image_size1": torch.tensor([[640., 480.]])})
+        assert out["matches0"].shape == (1, 64)
+        print("ok")
+    """)
+    env_path = f"{tmp_path}"
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "ok"
