@@ -17,7 +17,7 @@ from matchers.base import ConfigError, merge_strict
 from . import extract, localization, triangulate
 
 DEFAULTS: dict[str, Any] = {
-    "extract": dict(extract.DEFAULT_CONF),
+    "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},
     "pairs": {
         "db": {"method": "auto", "num_matched": 20, "file": None},
         "loc": {"method": "auto", "num_matched": 50, "file": None},
@@ -34,6 +34,7 @@ CHOICES = {
     "pairs.db.method": ("auto", "exhaustive", "poses", "covisibility", "file"),
     "pairs.loc.method": ("auto", "exhaustive", "file"),
     "extract.descriptor_dtype": ("float32", "float16"),
+    "extract.backend": ("opencv", "kornia"),
     "device": ("cpu", "cuda"),
 }
 POSITIVE = {"extract.max_keypoints", "extract.resize_max", "extract.contrast_threshold", "extract.edge_threshold",

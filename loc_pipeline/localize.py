@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", type=Path, help="ground-truth poses (results format) to evaluate against")
     p.add_argument("--pairs-db", type=Path, help="pairs file for the database (replaces config pairs.db)")
     p.add_argument("--pairs-loc", type=Path, help="pairs / retrieval file for the queries")
+    p.add_argument("--submission", type=Path,
+                   help="also write a benchmark submission (visuallocalization.net format, every query once)")
+    p.add_argument("--plots", action="store_true", help="write the standard figures as PNG next to the results")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -111,7 +114,13 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
         return result
 
     names = split.db_names + [q for q, _ in split.queries]
-    timed("extract", extract.main, conf["extract"], split.image_dir, features, names, overwrite, skip_unreadable)
+    extract_conf = dict(conf["extract"])
+    backend = extract_conf.pop("backend")
+    if backend == "kornia":
+        from . import extract_kornia as extractor
+    else:
+        extractor = extract
+    timed("extract", extractor.main, extract_conf, split.image_dir, features, names, overwrite, skip_unreadable)
     skipped = features.with_name(features.stem + "_skipped.txt")
     if skipped.exists():
         bad = set(skipped.read_text().split())
@@ -167,6 +176,14 @@ def run(args: argparse.Namespace) -> dict:
         thr = evaluate.resolve_thresholds(conf["evaluation"]["thresholds"], split.thresholds)
         split_out = out if len(splits) == 1 else out / split.name
         entries[split.name] = run_split(split, conf, split_out, out, args.overwrite, args.skip_unreadable, timings)
+        if args.submission:
+            from .submission import write_submission
+            target = args.submission if len(splits) == 1 else args.submission.with_name(
+                f"{args.submission.stem}_{split.name.replace('/', '_')}{args.submission.suffix}")
+            info = write_submission(target, split, Path(entries[split.name]["results"]))
+            entries[split.name]["submission"] = str(target)
+            print(f"submission: {info['num_queries']} queries ({info['num_localized']} localized, "
+                  f"{info['num_fallback']} with the fallback pose) -> {target}")
         if split.gt:
             ev = evaluate.main(Path(entries[split.name]["results"]), split.gt, split.conditions, thr,
                                split_out / "errors.csv")
@@ -198,6 +215,13 @@ def run(args: argparse.Namespace) -> dict:
         print("\n\n".join(tables))
     else:
         print(f"No ground truth for {dataset}: poses written to {out}/results.txt")
+        for split in splits:
+            if split.extra.get("no_gt_message"):
+                print(split.extra["no_gt_message"])
+    if args.plots:
+        from .viz import save_plots
+        for path in save_plots(out):
+            print(f"plot: {path}")
     print(f"\nmanifest: {out / 'manifest.json'}")
     return manifest
 

@@ -32,9 +32,9 @@ def test_yaml_file_unknown_key(tmp_path):
 def test_shipped_configs_are_valid():
     from pathlib import Path
     root = Path(__file__).resolve().parents[1] / "configs"
-    for path in sorted(root.rglob("*.yaml")):
-        try:
-            config.load(path)
-        except ConfigError as err:
-            if "unknown matcher" not in str(err):
-                raise
+    paths = sorted(root.rglob("*.yaml"))
+    assert {p.name for p in paths} >= {"sift_nn-ratio.yaml", "sift_nn-mutual.yaml", "sift_lecot.yaml",
+                                       "sift_oanet.yaml", "sift_cne.yaml"}
+    for path in paths:
+        conf = config.load(path)
+        assert conf["dataset"] == "aachen" and conf["extract"]["max_keypoints"] == 4096
