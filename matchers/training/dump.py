@@ -99,7 +99,10 @@ def load_synthetic(seed: int, workdir: Path) -> list[View]:
     from loc_pipeline.datasets import synthetic
 
     root = workdir / f"seed{seed}"
-    info = synthetic.generate(root, seed)
+    try:
+        info = synthetic.generate(root, seed, num_db=36, num_day=0, num_night=0)
+    except (ValueError, TypeError):
+        info = synthetic.generate(root, seed)
     images_dir, model_dir = _find_colmap_layout(root, info)
     return load_colmap(images_dir, model_dir)
 
@@ -312,6 +315,7 @@ def main(argv=None) -> int:
     p.add_argument("--min-inliers", type=int, default=15)
     p.add_argument("--max-pairs", type=int, default=None, help="per scene, random subset")
     p.add_argument("--seed", type=int, default=1234)
+    p.add_argument("--workdir", type=Path, default=None, help="synthetic: keep the rendered towns here")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
     rng = np.random.default_rng(a.seed)
@@ -336,8 +340,9 @@ def main(argv=None) -> int:
         if 0 in a.seeds:
             p.error("seed 0 is the demo/test scene: never dump it for training")
         with tempfile.TemporaryDirectory() as tmp:
+            work = a.workdir or Path(tmp)
             for s in a.seeds:
-                got = dump_views(load_synthetic(s, Path(tmp)), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs,
+                got = dump_views(load_synthetic(s, work), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs,
                                  rng, f"seed{s}")
                 print(f"seed {s}: {len(got)} pairs", file=sys.stderr)
                 pairs += got

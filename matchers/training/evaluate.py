@@ -131,34 +131,53 @@ def main(argv=None) -> int:
     p.add_argument("--no-ransac", action="store_true")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--seed", type=int, default=0, help="cv2 RNG seed for RANSAC")
+    p.add_argument("--workers", type=int, default=1, help="evaluate the methods in this many processes")
     a = p.parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
-    pairs = read_pairs(a.data)
-    if a.max_pairs:
-        pairs = pairs[: a.max_pairs]
-    results = []
-    for i, name in enumerate(a.model):
-        w = a.weights[i] if a.weights else None
+    jobs = [(name, a.weights[i] if a.weights else None) for i, name in enumerate(a.model)]
+    if not a.no_baselines:
+        jobs += [("NN + RANSAC", None), ("NN-ratio(0.8) + RANSAC", None)]
+    spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads)
+    if a.workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(a.workers, mp_context=mp.get_context("spawn")) as ex:
+            done = list(ex.map(_run_job, jobs, [spec] * len(jobs)))
+    else:
+        done = [_run_job(j, spec) for j in jobs]
+    results = [r for r in done if r is not None]
+    print(markdown_table(results, len(_load_pairs(a.data, a.max_pairs))))
+    return 0
+
+
+def _load_pairs(path, max_pairs):
+    pairs = read_pairs(path)
+    return pairs[:max_pairs] if max_pairs else pairs
+
+
+def _run_job(job, spec):
+    """One method (network or baseline) on the dump; returns (name, summary) or None if its weights are absent."""
+    (name, weights), (data, max_pairs, seed, ransac, threads) = job, spec
+    if threads:
+        torch.set_num_threads(threads)
+    pairs = _load_pairs(data, max_pairs)
+    cv2.setRNGSeed(seed)
+    t0 = time.time()
+    if name == "NN + RANSAC":
+        rows = evaluate_baseline(pairs)
+    elif name == "NN-ratio(0.8) + RANSAC":
+        rows = evaluate_baseline(pairs, 0.8)
+    else:
         try:
-            net = load_model(name, w)
+            net = load_model(name, weights)
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
-            continue
-        cv2.setRNGSeed(a.seed)
-        t0 = time.time()
-        rows = evaluate_model(net, name, pairs, ransac=not a.no_ransac)
-        print(f"{name}: {time.time() - t0:.1f} s", file=sys.stderr)
-        results.append((name, metrics.summarize(rows)))
-    if not a.no_baselines:
-        cv2.setRNGSeed(a.seed)
-        results.append(("NN + RANSAC", metrics.summarize(evaluate_baseline(pairs))))
-        cv2.setRNGSeed(a.seed)
-        results.append(("NN-ratio(0.8) + RANSAC", metrics.summarize(evaluate_baseline(pairs, 0.8))))
-    print(markdown_table(results, len(pairs)))
-    return 0
+            return None
+        rows = evaluate_model(net, name, pairs, ransac=ransac)
+    print(f"{name}: {time.time() - t0:.1f} s", file=sys.stderr)
+    return name, metrics.summarize(rows)
 
 
 if __name__ == "__main__":

@@ -62,12 +62,20 @@ def _recover_pose(E, p1, p2, mask=None):
         return 0, None, None
 
 
-def find_essential(p1: np.ndarray, p2: np.ndarray, threshold: float = 1e-3, prob: float = 0.999):
-    """cv2.findEssentialMat on normalized points (K = I, RANSAC); (E stack, mask) or (None, None)."""
-    try:
-        E, mask = cv2.findEssentialMat(p1, p2, np.eye(3), method=cv2.RANSAC, prob=prob, threshold=threshold)
-    except cv2.error:
-        return None, None
+def find_essential(p1: np.ndarray, p2: np.ndarray, threshold: float = 1e-3, prob: float = 0.999,
+                   retries: int = 5):
+    """cv2.findEssentialMat on normalized points (K = I, RANSAC); (E stack, mask) or (None, None).
+
+    OpenCV 5 aborts the whole RANSAC when one minimal sample is degenerate (solvePoly assertion); the call is
+    retried, with the RNG advanced, up to ``retries`` times before the pair counts as a failure.
+    """
+    E = mask = None
+    for _ in range(max(1, retries)):
+        try:
+            E, mask = cv2.findEssentialMat(p1, p2, np.eye(3), method=cv2.RANSAC, prob=prob, threshold=threshold)
+            break
+        except cv2.error:
+            E = mask = None
     if E is None or E.size == 0 or E.shape[0] % 3:
         return None, None
     return E, mask
