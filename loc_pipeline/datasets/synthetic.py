@@ -24,16 +24,16 @@ import cv2
 import numpy as np
 import pycolmap
 
-from .synthetic_render import (GROUND_HALF, SCENE_VERSION, TOWN_HALF, Scene, cast_rays, make_scene,
+from .synthetic_render import (INNER_HALF, SCENE_VERSION, TOWN_HALF, Scene, cast_rays, make_scene,
                                render_view)
 
 __all__ = ["SCENE_VERSION", "Scene", "generate", "make_scene", "render_view", "look_at", "rotmat_to_qvec",
-           "covisibility"]
+           "covisibility", "image_rng"]
 
 FRAME_DOC = ("world: x east, y north, z up, metres, ground plane z=0, town block [-30,30]x[-30,30]; "
              "camera: COLMAP (x right, y down, z forward), x_cam = R x_world + t, "
              "pixel (col i,row j) centred at (i+0.5, j+0.5); quaternions Hamilton, w first")
-CAMERA_REGION = 36.0
+CAMERA_REGION = 31.0
 
 
 def look_at(center, yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0):
@@ -72,7 +72,7 @@ def _grid_rays(R, t, K, width, height, nx, ny):
 
 
 def _view_ok(scene: Scene, cams, width, height, nx=9, ny=6):
-    """Whether each camera mostly sees building facades at 5-30 m and nothing closer than 2.5 m."""
+    """Whether each camera mostly sees building facades at 6-30 m and nothing closer than 3 m."""
     dirs, origins = [], []
     for R, t, K in cams:
         dirs.append(_grid_rays(R, t, K, width, height, nx, ny))
@@ -84,15 +84,19 @@ def _view_ok(scene: Scene, cams, width, height, nx=9, ny=6):
     ok = np.zeros(len(cams), bool)
     for i in range(len(cams)):
         d = dist[i][wall[i]]
-        if wall[i].mean() < 0.4:
+        if wall[i].mean() < 0.5:
             continue
         med = np.median(d)
-        ok[i] = 5.0 <= med <= 30.0 and np.min(dist[i]) > 2.5
+        ok[i] = 6.0 <= med <= 30.0 and np.min(dist[i]) > 3.0
     return ok
 
 
 def covisibility(scene: Scene, cam_a, cams_b, width, height, nx=16, ny=12) -> np.ndarray:
-    """Fraction of the geometry seen on a grid of camera a's pixels that is also visible in each camera b."""
+    """Share of camera a's visible surface (pixel grid) that each camera b sees at a matchable scale.
+
+    A point counts when it is unoccluded and inside b, its image scale in a and b differs by less than
+    2x and the two viewing rays meet at under 45 degrees; cameras are (R, t, K) triples.
+    """
     Ra, ta, Ka = cam_a
     Ca = -Ra.T @ ta
     dirs = _grid_rays(Ra, ta, Ka, width, height, nx, ny)
@@ -101,21 +105,26 @@ def covisibility(scene: Scene, cam_a, cams_b, width, height, nx=16, ny=12) -> np
     if not keep.any():
         return np.zeros(len(cams_b))
     P = Ca + dist[keep, None] * dirs[keep]
+    da = dist[keep]
+    fa = np.sqrt(Ka[0, 0] * Ka[1, 1])
     out = np.zeros(len(cams_b))
     origins, rays, owners, lengths = [], [], [], []
     for j, (R, t, K) in enumerate(cams_b):
         pc = P @ R.T + t
         uv = pc[:, :2] / np.maximum(pc[:, 2:3], 1e-9) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        inside = (pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-        if not inside.any():
-            continue
         C = -R.T @ t
-        v = P[inside] - C
+        v = P - C
         n = np.linalg.norm(v, axis=1)
-        origins.append(np.repeat(C[None], len(v), 0))
-        rays.append(v / n[:, None])
-        owners.append(np.full(len(v), j))
-        lengths.append(n)
+        scale = (fa / da) / (np.sqrt(K[0, 0] * K[1, 1]) / n)
+        cos = np.einsum("ij,ij->i", v / n[:, None], dirs[keep])
+        ok = ((pc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+              & (scale > 0.5) & (scale < 2.0) & (cos > np.cos(np.pi / 4)))
+        if not ok.any():
+            continue
+        origins.append(np.repeat(C[None], ok.sum(), 0))
+        rays.append(v[ok] / n[ok, None])
+        owners.append(np.full(ok.sum(), j))
+        lengths.append(n[ok])
     if origins:
         d, _ = cast_rays(scene, np.concatenate(origins), np.concatenate(rays))
         n = np.concatenate(lengths)
@@ -171,7 +180,7 @@ def _sample_cameras(scene: Scene, seed, num_db, num_day, num_night, width, heigh
                               [0, f, round(height / 2 + qrng.uniform(-4, 4), 3)], [0, 0, 1.0]])
                 if not _view_ok(scene, [(R, t, K)], width, height)[0]:
                     continue
-                if covisibility(scene, (R, t, K), [db[a]], width, height, 12, 9)[0] < 0.35:
+                if covisibility(scene, (R, t, K), [db[a]], width, height, 12, 9)[0] < 0.4:
                     continue
                 out.append(((R, t, K), a))
                 break
@@ -182,8 +191,14 @@ def _sample_cameras(scene: Scene, seed, num_db, num_day, num_night, width, heigh
     return db, queries(num_day, 2), queries(num_night, 3)
 
 
+def image_rng(seed: int, group: int, index: int) -> np.random.Generator:
+    """Exposure/noise generator of one image (group 1: db, 2: day queries, 3: night queries)."""
+    return np.random.default_rng([int(seed), 100 + int(group), int(index)])
+
+
 def _intr_line(name, K, width, height):
-    return f"{name} PINHOLE {width} {height} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}\n"
+    vals = " ".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    return f"{name} PINHOLE {int(width)} {int(height)} {vals}\n"
 
 
 def _pose_line(name, R, t):
@@ -208,6 +223,14 @@ def _is_complete(root: Path, params) -> bool:
     return ((img / "db" / f"db_{params['num_db'] - 1:04d}.jpg").exists()
             and (root / "3D-models" / "reference" / "images.bin").exists()
             and (root / "gt" / "query_poses.txt").exists())
+
+
+def _is_ours(root: Path) -> bool:
+    try:
+        info = json.loads((root / "scene.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(info, dict) and str(info.get("version", "")).startswith("synthetic-town")
 
 
 def _write_model(path: Path, names, cams, width, height):
@@ -237,7 +260,7 @@ def generate(root: str | Path, seed: int = 0, num_db: int = 36, num_day: int = 1
         raise ValueError("images must be at least 640x480")
     if not overwrite and _is_complete(root, params):
         return root
-    if root.exists() and any(root.iterdir()) and not overwrite and not (root / "scene.json").exists():
+    if root.exists() and any(root.iterdir()) and not overwrite and not _is_ours(root):
         raise FileExistsError(f"{root} exists and does not hold a synthetic dataset; pass overwrite=True")
 
     scene = make_scene(seed)
@@ -246,7 +269,7 @@ def generate(root: str | Path, seed: int = 0, num_db: int = 36, num_day: int = 1
     tmp = root.parent / f".{root.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         _write_dataset(tmp, scene, seed, params, db, day, night, width, height)
-        _swap_into_place(tmp, root, params)
+        _swap_into_place(tmp, root, params, overwrite)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -266,7 +289,7 @@ def _write_dataset(tmp: Path, scene, seed, params, db, day, night, width, height
 
     def work(job):
         name, (R, t, K), cond, key = job
-        rng = np.random.default_rng([int(seed), 100 + key[0], key[1]])
+        rng = image_rng(seed, *key)
         img = render_view(scene, R, t, K, width, height, cond, rng)
         ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
         if not ok:
@@ -308,12 +331,13 @@ def _write_dataset(tmp: Path, scene, seed, params, db, day, night, width, height
         "units": "metres",
         "frame": FRAME_DOC,
         "town_half_extent": TOWN_HALF,
-        "ground_half_extent": GROUND_HALF,
+        "ground_fine_half_extent": INNER_HALF,
         "boxes": [{"kind": k, "min": [round(float(v), 6) for v in lo], "max": [round(float(v), 6) for v in hi]}
                   for k, lo, hi in zip(scene.kind, scene.lo, scene.hi)],
         "lamps": np.round(scene.lamps, 6).tolist(),
         "sun_direction": np.round(scene.sun, 6).tolist(),
-        "overlap_note": "covisible: fraction of a 16x12 pixel grid's surface points visible in that db image",
+        "overlap_note": "covisible: share of a 16x12 pixel grid's surface points that the db image sees unoccluded, "
+                        "at < 2x scale change and < 45 deg viewing-angle change",
         "query_overlap": overlap,
         "db_overlap": db_overlap,
         "complete": True,
@@ -321,7 +345,9 @@ def _write_dataset(tmp: Path, scene, seed, params, db, day, night, width, height
     (tmp / "scene.json").write_text(json.dumps(info, indent=1))
 
 
-def _swap_into_place(tmp: Path, root: Path, params):
+def _swap_into_place(tmp: Path, root: Path, params, overwrite: bool):
+    if not overwrite and _is_complete(root, params):
+        return
     old = None
     if root.exists():
         old = root.parent / f".{root.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"

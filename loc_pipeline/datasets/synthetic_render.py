@@ -17,35 +17,58 @@ import numpy as np
 SCENE_VERSION = "synthetic-town-1"
 
 TOWN_HALF = 30.0
-GROUND_HALF = 42.0
+INNER_HALF = 33.0
+OUTER_HALF = 100.0
 LOT_EDGES = ((-30.0, -16.0), (-7.0, 7.0), (16.0, 30.0))
 FACADE_TEXEL = 0.025
-GROUND_TEXEL = 0.035
+GROUND_TEXEL = 0.025
+OUTER_TEXEL = 0.15
 OBJECT_TEXEL = 0.02
+ROOF_TEXEL = 0.1
+LIGHTMAP_TEXEL = 0.25
+LAMP_POWER = 8.0
 SKY = -1
+
+DAY_HORIZON = np.array([0.80, 0.86, 0.94], np.float32)
+DAY_ZENITH = np.array([0.33, 0.52, 0.86], np.float32)
+NIGHT_HORIZON = np.array([0.045, 0.05, 0.08], np.float32)
+NIGHT_ZENITH = np.array([0.005, 0.008, 0.02], np.float32)
+NIGHT_AMBIENT = np.array([0.06, 0.078, 0.13], np.float32)
+LAMP_COLOR = np.array([1.0, 0.72, 0.42], np.float32)
+WINDOW_COLOR = np.array([1.0, 0.82, 0.55], np.float32)
+NIGHT_SHOT = 0.0012
+NIGHT_READ = 2.5 / 255
+NIGHT_BLUR = 0.5
 
 
 @dataclass
 class Scene:
-    """Boxes on a ground plane with mip-mapped RGBA+emission textures packed in one atlas.
+    """Boxes on a ground plane, with mip-mapped textures and baked light maps packed in flat atlases.
 
-    Face ids: 6 * box + 2 * axis + side (side 0 = low plane, 1 = high plane);
-    the ground is face ``6 * num_boxes``; sky is -1.
+    Face ids: ``6 * box + 2 * axis + side`` (side 0: the box's low plane along that axis, 1: high
+    plane); ``6 * num_boxes`` is the ground inside the town (fine texture), ``6 * num_boxes + 1`` the
+    ground outside it; sky is -1. Texture coordinates of a point p on face f, in metres, are
+    ``u = ua[f, :3] @ p + ua[f, 3]`` (right) and ``v = va[f, :3] @ p + va[f, 3]`` (down).
     """
 
     seed: int
     lo: np.ndarray
     hi: np.ndarray
     kind: list
-    face_origin: np.ndarray
-    face_u: np.ndarray
-    face_v: np.ndarray
     face_normal: np.ndarray
+    face_ua: np.ndarray
+    face_va: np.ndarray
+    face_size: np.ndarray
     face_texel: np.ndarray
     level_base: np.ndarray
     level_w: np.ndarray
     level_h: np.ndarray
     atlas: np.ndarray
+    lm_base: np.ndarray
+    lm_w: np.ndarray
+    lm_h: np.ndarray
+    lm_day: np.ndarray
+    lm_night: np.ndarray
     lamps: np.ndarray
     sun: np.ndarray
 
@@ -69,12 +92,11 @@ class Scene:
         return best
 
     def free_space(self, xy: np.ndarray, margin: float = 1.0) -> np.ndarray:
-        """True where a camera at ground position xy is outside every box expanded by margin."""
+        """True where a ground position xy is outside every box expanded by ``margin``."""
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
         ok = np.ones(len(xy), bool)
         for lo, hi in zip(self.lo, self.hi):
-            inside = np.all((xy > lo[:2] - margin) & (xy < hi[:2] + margin), axis=1)
-            ok &= ~inside
+            ok &= ~np.all((xy > lo[:2] - margin) & (xy < hi[:2] + margin), axis=1)
         return ok
 
 
@@ -89,13 +111,16 @@ def _noise(rng, h, w, cell, ch=None):
     big = cv2.resize(g, (int(gw * cell), int(gh * cell)), interpolation=cv2.INTER_CUBIC)
     oy = int(rng.integers(0, int(cell) + 1))
     ox = int(rng.integers(0, int(cell) + 1))
-    return big[oy:oy + h, ox:ox + w] - 0.5
+    big -= 0.5
+    return big[oy:oy + h, ox:ox + w]
 
 
 def _fbm(rng, h, w, texel, cells_m, amps, ch=None):
     out = np.zeros((h, w) if ch is None else (h, w, ch), np.float32)
     for c, a in zip(cells_m, amps):
-        out += a * _noise(rng, h, w, c / texel, ch)
+        nz = _noise(rng, h, w, c / texel, ch)
+        nz *= a
+        out += nz
     return out
 
 
@@ -156,6 +181,16 @@ def _shapes(rng, img, emis, n, x_rng, y_rng, size_rng, texel, sat=(0.5, 1.0), li
             cv2.fillPoly(img, [pts.astype(np.int32)], col, cv2.LINE_AA)
 
 
+def _spots(rng, img, texel, specs):
+    """Irregular light and dark blotches from thresholded value noise (blob features at several scales)."""
+    h, w = img.shape[:2]
+    fac = np.ones((h, w), np.float32)
+    for cell, thr, amp in specs:
+        nz = _noise(rng, h, w, cell / texel)
+        fac += amp * ((nz < -thr).astype(np.float32) - (nz > thr))
+    img *= fac[..., None]
+
+
 def _building_style(rng):
     return dict(
         color=_rand_color(rng, (0.1, 0.55), (0.5, 0.9)),
@@ -165,7 +200,7 @@ def _building_style(rng):
         floor_h=rng.uniform(2.9, 3.6),
         win_w=rng.uniform(0.8, 1.5),
         win_h=rng.uniform(1.2, 1.8),
-        spacing=rng.uniform(2.0, 3.4),
+        spacing=rng.uniform(1.8, 3.0),
         frame=_rand_color(rng, (0.0, 0.5), (0.2, 0.95)),
         glass=_rand_color(rng, (0.1, 0.4), (0.12, 0.35)),
         band=_rand_color(rng, (0.0, 0.3), (0.3, 0.95)),
@@ -250,7 +285,7 @@ def _facade_texture(rng, w_m, h_m, st):
                 cv2.rectangle(img, (gx0, my - 1), (gx1, my + 1), fr, -1)
             if rng.random() < 0.3:
                 cv2.rectangle(emis, (gx0, gy0), (gx1, gy1), float(rng.uniform(0.5, 1.0)), -1)
-    gy = int((h_m - 0.0) / t)
+    gy = int(h_m / t)
     if st["shops"] and w_m > 3:
         xs = rng.uniform(0.3, 1.0)
         while xs < w_m - 1.5:
@@ -290,13 +325,17 @@ def _facade_texture(rng, w_m, h_m, st):
     streak = _noise(rng, 1, w, 0.3 / t)[0][None, :] * np.ones((h, 1), np.float32)
     lum = 1 + _fbm(rng, h, w, t, (0.4, 0.1, 0.04), (0.18, 0.12, 0.1)) + 0.25 * streak - 0.25 * grime
     img *= lum[..., None]
+    _shapes(rng, img, emis, int(0.4 * w_m * h_m), (0, w_m), (0, h_m), (0.05, 0.35), t, (0.0, 0.8))
+    _spots(rng, img, t, ((0.07, 0.3, 0.3), (0.2, 0.32, 0.25)))
     img += 0.03 * rng.standard_normal((h, w, 1), dtype=np.float32)
     return _pack(img, emis)
 
 
 def _pack(img, emis):
     out = np.empty(img.shape[:2] + (4,), np.uint8)
-    out[..., :3] = np.clip(img * 255 + 0.5, 0, 255)
+    img *= 255
+    img += 0.5
+    out[..., :3] = np.clip(img, 0, 255)
     out[..., 3] = np.clip(emis * 255 + 0.5, 0, 255)
     return out
 
@@ -304,27 +343,32 @@ def _pack(img, emis):
 def _ground_texture(rng, lots_lo, lots_hi):
     """Asphalt streets, paved plaza and sidewalks, markings and grass outside the town."""
     t = GROUND_TEXEL
-    n = int(round(2 * GROUND_HALF / t))
+    n = int(round(2 * INNER_HALF / t))
     img = np.empty((n, n, 3), np.float32)
     img[:] = (0.30, 0.30, 0.31)
-    img *= 1 + _fbm(rng, n, n, t, (8.0, 2.0), (0.3, 0.2), 3)
-    img *= (1 + _fbm(rng, n, n, t, (0.5, 0.12, 0.05), (0.3, 0.2, 0.15)))[..., None]
+    ring = int(round((INNER_HALF - TOWN_HALF - 2) / t))
+    for sl in ((slice(0, ring), slice(None)), (slice(n - ring, n), slice(None)),
+               (slice(None), slice(0, ring)), (slice(None), slice(n - ring, n))):
+        img[sl] = (0.25, 0.42, 0.16)
+    m = n // 8 + 1
+    fac = cv2.resize(_fbm(rng, m, m, 8 * t, (8.0, 2.0), (0.12, 0.08), 3), (n, n), interpolation=cv2.INTER_LINEAR)
+    fac += 1
+    img *= fac
+    del fac
+    fac = _fbm(rng, n, n, t, (3.0, 0.5, 0.12, 0.05), (0.3, 0.3, 0.2, 0.15))
+    fac += 1
+    img *= fac[..., None]
+    del fac
 
     def px(x):
-        return int(round((x + GROUND_HALF) / t))
+        return int(round((x + INNER_HALF) / t))
 
     def py(y):
-        return int(round((GROUND_HALF - y) / t))
+        return int(round((INNER_HALF - y) / t))
 
     def region(x0, y0, x1, y1):
         return slice(py(y1), py(y0)), slice(px(x0), px(x1))
 
-    grass = np.ones((n, n), bool)
-    grass[region(-TOWN_HALF - 2, -TOWN_HALF - 2, TOWN_HALF + 2, TOWN_HALF + 2)] = False
-    gcol = np.array((0.25, 0.42, 0.16), np.float32)
-    gtex = gcol * (1 + _fbm(rng, n, n, t, (3.0, 0.7, 0.15, 0.05), (0.4, 0.3, 0.25, 0.2), 3))
-    img[grass] = gtex[grass]
-    del gtex
     for (x0, y0), (x1, y1) in zip(lots_lo, lots_hi):
         ys, xs = region(x0 - 2.0, y0 - 2.0, x1 + 2.0, y1 + 2.0)
         hh, ww = ys.stop - ys.start, xs.stop - xs.start
@@ -358,18 +402,19 @@ def _ground_texture(rng, lots_lo, lots_hi):
         r = rng.uniform(0.2, 0.5)
         cv2.circle(img, (px(x), py(y)), int(r / t), (0.2, 0.2, 0.22), -1, cv2.LINE_AA)
         cv2.circle(img, (px(x), py(y)), int(r / t * 0.8), (0.35, 0.33, 0.3), 2, cv2.LINE_AA)
-    _shapes(rng, img, emis, 500, (0, 2 * GROUND_HALF), (0, 2 * GROUND_HALF), (0.2, 1.5), t, (0.0, 0.5))
-    _shapes(rng, img, emis, 160, (GROUND_HALF - 12, GROUND_HALF + 12), (GROUND_HALF - 12, GROUND_HALF + 12),
+    _shapes(rng, img, emis, 500, (0, 2 * INNER_HALF), (0, 2 * INNER_HALF), (0.2, 1.5), t, (0.0, 0.5))
+    _shapes(rng, img, emis, 160, (INNER_HALF - 12, INNER_HALF + 12), (INNER_HALF - 12, INNER_HALF + 12),
             (0.2, 1.0), t, (0.6, 1.0))
     for _ in range(150):
         pts = np.cumsum(rng.normal(0, 0.4 / t, (8, 2)), 0) + [px(rng.uniform(-35, 35)), py(rng.uniform(-35, 35))]
         cv2.polylines(img, [pts.astype(np.int32)], False, (0.12, 0.12, 0.12), 2, cv2.LINE_AA)
+    _shapes(rng, img, emis, 1500, (0, 2 * INNER_HALF), (0, 2 * INNER_HALF), (0.05, 0.3), t, (0.0, 0.9))
+    _spots(rng, img, t, ((0.06, 0.3, 0.3), (0.15, 0.32, 0.25)))
     img += 0.03 * rng.standard_normal((n, n, 1), dtype=np.float32)
     return _pack(img, emis)
 
 
-def _object_texture(rng, w_m, h_m):
-    t = OBJECT_TEXEL
+def _object_texture(rng, w_m, h_m, t):
     w = max(2, int(math.ceil(w_m / t)))
     h = max(2, int(math.ceil(h_m / t)))
     img = np.empty((h, w, 3), np.float32)
@@ -377,6 +422,28 @@ def _object_texture(rng, w_m, h_m):
     img *= 1 + _fbm(rng, h, w, t, (1.0, 0.2, 0.05), (0.3, 0.2, 0.15), 3)
     emis = np.zeros((h, w), np.float32)
     _shapes(rng, img, emis, int(10 + 12 * w_m * h_m), (0, w_m), (0, h_m), (0.1, 0.8), t, lit=0.2)
+    return _pack(img, emis)
+
+
+def _roof_texture(rng, w_m, h_m):
+    """Plain gravel roof (only seen from afar or above)."""
+    w = max(2, int(math.ceil(w_m / ROOF_TEXEL)))
+    h = max(2, int(math.ceil(h_m / ROOF_TEXEL)))
+    img = np.empty((h, w, 3), np.float32)
+    img[:] = _rand_color(rng, (0.0, 0.2), (0.3, 0.6))
+    img *= 1 + _fbm(rng, h, w, ROOF_TEXEL, (2.0, 0.4), (0.3, 0.2), 3)
+    return _pack(img, np.zeros((h, w), np.float32))
+
+
+def _outer_texture(rng):
+    """Coarse meadow with paths and bushes around the town."""
+    t = OUTER_TEXEL
+    n = int(round(2 * OUTER_HALF / t))
+    img = np.empty((n, n, 3), np.float32)
+    img[:] = (0.25, 0.42, 0.16)
+    img *= 1 + _fbm(rng, n, n, t, (12.0, 3.0, 0.7), (0.4, 0.3, 0.25), 3)
+    emis = np.zeros((n, n), np.float32)
+    _shapes(rng, img, emis, 900, (0, 2 * OUTER_HALF), (0, 2 * OUTER_HALF), (0.5, 4.0), t, (0.2, 0.7))
     return _pack(img, emis)
 
 
@@ -394,6 +461,7 @@ def _pyramid(tex):
 def _layout(rng):
     """Building footprints and heights on the 3x3 lot grid (centre lot is the plaza) and plaza furniture."""
     lo, hi, kind = [], [], []
+    splits = 4
     for i, (x0, x1) in enumerate(LOT_EDGES):
         for j, (y0, y1) in enumerate(LOT_EDGES):
             if i == 1 and j == 1:
@@ -401,7 +469,8 @@ def _layout(rng):
             ins = rng.uniform(0.3, 1.5, 4)
             bx0, bx1, by0, by1 = x0 + ins[0], x1 - ins[1], y0 + ins[2], y1 - ins[3]
             parts = [(bx0, by0, bx1, by1)]
-            if rng.random() < 0.4:
+            if rng.random() < 0.4 and splits > 0:
+                splits -= 1
                 gap = rng.uniform(1.2, 2.5)
                 f = rng.uniform(0.35, 0.65)
                 if rng.random() < 0.5:
@@ -431,7 +500,7 @@ def _layout(rng):
 
 
 def _face_frames(lo, hi):
-    """Origin, u (texture right) and v (texture down) axes and size of the 6 faces of a box."""
+    """(normal, u axis, v axis, origin, width, height) of the 6 faces of a box, in face-id order."""
     out = []
     for axis in range(3):
         for side in range(2):
@@ -440,59 +509,18 @@ def _face_frames(lo, hi):
             if axis < 2:
                 u = np.array([-n[1], n[0], 0.0])
                 v = np.array([0.0, 0.0, -1.0])
-            elif side:
-                u = np.array([1.0, 0.0, 0.0])
-                v = np.array([0.0, -1.0, 0.0])
             else:
                 u = np.array([1.0, 0.0, 0.0])
-                v = np.array([0.0, 1.0, 0.0])
+                v = np.array([0.0, -1.0 if side else 1.0, 0.0])
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-            corners = corners[np.isclose(corners[:, axis], hi[axis] if side else lo[axis])]
+            corners = corners[corners[:, axis] == (hi[axis] if side else lo[axis])]
             cu, cv_ = corners @ u, corners @ v
             origin = corners[0] + u * (cu.min() - cu[0]) + v * (cv_.min() - cv_[0])
-            out.append((origin, u, v, n, cu.max() - cu.min(), cv_.max() - cv_.min()))
+            out.append((n, u, v, origin, cu.max() - cu.min(), cv_.max() - cv_.min()))
     return out
 
 
-def make_scene(seed: int = 0) -> Scene:
-    """Build the deterministic town of ``seed``: geometry, textures (mip atlas), street lamps and sun."""
-    rng = np.random.default_rng([int(seed), 7])
-    lo, hi, kind = _layout(rng)
-    styles = {}
-    origins, us, vs, normals, texels, pyramids = [], [], [], [], [], []
-    for b in range(len(lo)):
-        st = styles.setdefault(b, _building_style(rng))
-        for k, (o, u, v, n, w_m, h_m) in enumerate(_face_frames(lo[b], hi[b])):
-            frng = np.random.default_rng([int(seed), 11, b, k])
-            if kind[b] == "building":
-                if k < 4:
-                    tex = _facade_texture(frng, w_m, h_m, st)
-                    texel = FACADE_TEXEL
-                elif k == 5:
-                    tex = _object_texture(frng, min(w_m, 6.0), min(h_m, 6.0))
-                    texel = max(w_m, h_m) / max(tex.shape[:2])
-                else:
-                    tex = np.full((2, 2, 4), 60, np.uint8)
-                    texel = max(w_m, h_m)
-            else:
-                tex = _object_texture(frng, w_m, h_m) if k != 4 else np.full((2, 2, 4), 60, np.uint8)
-                texel = OBJECT_TEXEL if k != 4 else max(w_m, h_m)
-            origins.append(o)
-            us.append(u)
-            vs.append(v)
-            normals.append(n)
-            texels.append(texel)
-            pyramids.append(_pyramid(tex))
-    lots = [(LOT_EDGES[i][0], LOT_EDGES[j][0]) for i in range(3) for j in range(3) if (i, j) != (1, 1)]
-    lots_hi = [(LOT_EDGES[i][1], LOT_EDGES[j][1]) for i in range(3) for j in range(3) if (i, j) != (1, 1)]
-    gtex = _ground_texture(np.random.default_rng([int(seed), 13]), lots, lots_hi)
-    origins.append(np.array([-GROUND_HALF, GROUND_HALF, 0.0]))
-    us.append(np.array([1.0, 0.0, 0.0]))
-    vs.append(np.array([0.0, -1.0, 0.0]))
-    normals.append(np.array([0.0, 0.0, 1.0]))
-    texels.append(GROUND_TEXEL)
-    pyramids.append(_pyramid(gtex))
-
+def _pack_levels(pyramids):
     nlev = max(len(p) for p in pyramids)
     F = len(pyramids)
     base = np.zeros((F, nlev), np.int64)
@@ -500,213 +528,352 @@ def make_scene(seed: int = 0) -> Scene:
     lh = np.zeros((F, nlev), np.int64)
     chunks, off = [], 0
     for f, pyr in enumerate(pyramids):
-        for l in range(nlev):
-            a = pyr[min(l, len(pyr) - 1)]
-            if l < len(pyr):
-                chunks.append(a.reshape(-1, 4))
-                base[f, l] = off
+        for lev in range(nlev):
+            if lev < len(pyr):
+                a = pyr[lev]
+                chunks.append(np.ascontiguousarray(a).view(np.uint32).reshape(-1))
+                base[f, lev] = off
                 off += a.shape[0] * a.shape[1]
+                lh[f, lev], lw[f, lev] = a.shape[:2]
             else:
-                base[f, l] = base[f, l - 1]
-            lh[f, l], lw[f, l] = a.shape[:2]
-        if len(pyr) < nlev:
-            extra = 2.0 ** (len(pyr) - 1)
-            texels[f] = texels[f]
-            base[f, len(pyr):] = base[f, len(pyr) - 1]
-            del extra
-    atlas = np.concatenate(chunks, 0)
+                base[f, lev], lw[f, lev], lh[f, lev] = base[f, lev - 1], lw[f, lev - 1], lh[f, lev - 1]
+    return base, lw, lh, np.concatenate(chunks)
 
+
+def _place_lamps(rng, lo, hi, kind):
     lamps = []
-    lrng = np.random.default_rng([int(seed), 17])
     for b in range(len(lo)):
         if kind[b] != "building":
             continue
         c = (lo[b] + hi[b]) / 2
         for axis in range(2):
-            side = 1 if c[axis] < 0 else 0
-            if abs(c[axis]) < 5:
+            if abs(c[axis]) < 5 or rng.random() >= 0.75:
                 continue
-            if lrng.random() < 0.75:
-                p = np.zeros(3)
-                other = 1 - axis
-                p[other] = lrng.uniform(lo[b][other] + 1.0, hi[b][other] - 1.0)
-                p[axis] = (hi[b][axis] + 0.4) if side else (lo[b][axis] - 0.4)
-                p[2] = min(lrng.uniform(3.8, 4.6), hi[b][2] - 0.5)
-                lamps.append(p)
+            other = 1 - axis
+            p = np.zeros(3)
+            p[other] = rng.uniform(lo[b][other] + 1.0, hi[b][other] - 1.0)
+            p[axis] = hi[b][axis] + 0.4 if c[axis] < 0 else lo[b][axis] - 0.4
+            p[2] = min(rng.uniform(3.8, 4.6), hi[b][2] - 0.5)
+            lamps.append(p)
+    return np.array(lamps, np.float64).reshape(-1, 3)
+
+
+def make_scene(seed: int = 0) -> Scene:
+    """Build the deterministic town of ``seed``: boxes, textures, lamps, sun and baked light maps."""
+    rng = np.random.default_rng([int(seed), 7])
+    lo, hi, kind = _layout(rng)
+    normals, uas, vas, sizes, texels, pyramids = [], [], [], [], [], []
+    flat = np.full((2, 2, 4), 60, np.uint8)
+    for b in range(len(lo)):
+        st = _building_style(rng)
+        for k, (n, u, v, o, w_m, h_m) in enumerate(_face_frames(lo[b], hi[b])):
+            frng = np.random.default_rng([int(seed), 11, b, k])
+            if k == 4:
+                tex, texel = flat, max(w_m, h_m)
+            elif kind[b] == "building" and k < 4:
+                tex, texel = _facade_texture(frng, w_m, h_m, st), FACADE_TEXEL
+            elif kind[b] == "building":
+                tex, texel = _roof_texture(frng, w_m, h_m), ROOF_TEXEL
+            else:
+                tex, texel = _object_texture(frng, w_m, h_m, OBJECT_TEXEL), OBJECT_TEXEL
+            normals.append(n)
+            uas.append(np.append(u, -u @ o))
+            vas.append(np.append(v, -v @ o))
+            sizes.append((w_m, h_m))
+            texels.append(texel)
+            pyramids.append(_pyramid(tex))
+    lots = [(LOT_EDGES[i][0], LOT_EDGES[j][0]) for i in range(3) for j in range(3) if (i, j) != (1, 1)]
+    lots_hi = [(LOT_EDGES[i][1], LOT_EDGES[j][1]) for i in range(3) for j in range(3) if (i, j) != (1, 1)]
+    for half, texel, tex in (
+            (INNER_HALF, GROUND_TEXEL, _ground_texture(np.random.default_rng([int(seed), 13]), lots, lots_hi)),
+            (OUTER_HALF, OUTER_TEXEL, _outer_texture(np.random.default_rng([int(seed), 14])))):
+        normals.append(np.array([0.0, 0.0, 1.0]))
+        uas.append(np.array([1.0, 0.0, 0.0, half]))
+        vas.append(np.array([0.0, -1.0, 0.0, half]))
+        sizes.append((2 * half, 2 * half))
+        texels.append(texel)
+        pyramids.append(_pyramid(tex))
+    base, lw, lh, atlas = _pack_levels(pyramids)
+    lamps = _place_lamps(np.random.default_rng([int(seed), 17]), lo, hi, kind)
     az = rng.uniform(0, 2 * np.pi)
-    el = np.deg2rad(rng.uniform(30, 55))
+    el = np.deg2rad(rng.uniform(35, 60))
     sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    return Scene(
-        seed=int(seed), lo=lo, hi=hi, kind=kind,
-        face_origin=np.array(origins, np.float32), face_u=np.array(us, np.float32),
-        face_v=np.array(vs, np.float32), face_normal=np.array(normals, np.float32),
-        face_texel=np.array(texels, np.float32), level_base=base, level_w=lw, level_h=lh,
-        atlas=atlas, lamps=np.array(lamps, np.float64).reshape(-1, 3), sun=sun,
-    )
+    scene = Scene(
+        seed=int(seed), lo=lo, hi=hi, kind=kind, face_normal=np.array(normals, np.float32),
+        face_ua=np.array(uas, np.float32), face_va=np.array(vas, np.float32),
+        face_size=np.array(sizes, np.float32), face_texel=np.array(texels, np.float32),
+        level_base=base, level_w=lw, level_h=lh, atlas=atlas,
+        lm_base=None, lm_w=None, lm_h=None, lm_day=None, lm_night=None, lamps=lamps, sun=sun)
+    _bake_light_maps(scene)
+    return scene
 
 
-def cast_rays(scene: Scene, origins, dirs, pix=None, rects=None):
-    """First hit of each ray: (distance along the unit direction, face id or -1 for sky).
+def _bake_light_maps(scene: Scene):
+    """Sun visibility (day) and lamp irradiance with shadows (night) on a coarse grid of every face."""
+    F = len(scene.face_size)
+    bases, ws, hs, pts, nrm = [], [], [], [], []
+    off = 0
+    for f in range(F):
+        w_m, h_m = scene.face_size[f]
+        sp = LIGHTMAP_TEXEL if f < scene.ground_face + 1 else 4 * LIGHTMAP_TEXEL
+        if f % 6 == 4 and f < scene.ground_face:
+            sp = max(w_m, h_m)
+        nw = int(math.ceil(w_m / sp)) + 1
+        nh = int(math.ceil(h_m / sp)) + 1
+        us = np.minimum(np.arange(nw) * sp, w_m)
+        vs = np.minimum(np.arange(nh) * sp, h_m)
+        uu, vv = np.meshgrid(us, vs)
+        ua, va = scene.face_ua[f].astype(np.float64), scene.face_va[f].astype(np.float64)
+        n = scene.face_normal[f].astype(np.float64)
+        o = -ua[3] * ua[:3] - va[3] * va[:3] + n * (n @ _face_point(scene, f))
+        p = o + uu.reshape(-1, 1) * ua[:3] + vv.reshape(-1, 1) * va[:3]
+        pts.append(p + 0.02 * n)
+        nrm.append(np.repeat(n[None], len(p), 0))
+        bases.append(off)
+        ws.append(nw)
+        hs.append(nh)
+        off += nw * nh
+    P = np.concatenate(pts)
+    N = np.concatenate(nrm)
+    sun = scene.sun
+    day = np.maximum(N @ sun, 0.0)
+    lit = day > 0
+    day[lit] *= ~_occluded(scene, P[lit], np.broadcast_to(sun, (lit.sum(), 3)), np.full(lit.sum(), 1e4))
+    night = np.zeros((len(P), 3))
+    for lp in scene.lamps:
+        v = lp - P
+        d = np.linalg.norm(v, axis=1)
+        ndl = np.einsum("ij,ij->i", N, v) / d
+        act = (ndl > 0) & (d < 40)
+        vis = ~_occluded(scene, P[act], v[act] / d[act, None], d[act] - 0.05)
+        e = np.zeros(len(P))
+        e[np.flatnonzero(act)[vis]] = (ndl[act] / (d[act] ** 2 + 1.0))[vis]
+        night += e[:, None] * (LAMP_POWER * LAMP_COLOR)
+    scene.lm_base = np.array(bases, np.int64)
+    scene.lm_w = np.array(ws, np.int64)
+    scene.lm_h = np.array(hs, np.int64)
+    scene.lm_day = day.astype(np.float32)
+    scene.lm_night = night.astype(np.float32)
 
-    ``pix``/``rects`` optionally restrict each box to the rays whose pixel lies in its screen rectangle.
-    """
-    d = np.asarray(dirs, np.float32)
-    o = np.asarray(origins, np.float32)
-    per_ray = o.ndim == 2
-    n = len(d)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d
-    best = np.full(n, np.inf, np.float32)
-    bbox = np.full(n, -1, np.int64)
+
+def _face_point(scene, f):
+    if f >= scene.ground_face:
+        return np.zeros(3)
+    b, k = divmod(f, 6)
+    axis, side = divmod(k, 2)
+    p = np.zeros(3)
+    p[axis] = scene.hi[b][axis] if side else scene.lo[b][axis]
+    return p
+
+
+def _prep_dirs(d):
+    d = np.where(d == 0, np.float32(1e-12), d)
+    with np.errstate(divide="ignore"):
+        inv = np.float32(1.0) / d
+    return inv, np.abs(inv)
+
+
+def _slabs(scene, b, ox, oy, oz, inv, ainv, sl):
+    """Entry and exit distances of rays (in window ``sl``) through box ``b``."""
+    c = (scene.lo[b] + scene.hi[b]) * 0.5
+    h = (scene.hi[b] - scene.lo[b]) * 0.5
+    tn = tf = None
+    for a, oa in enumerate((ox, oy, oz)):
+        oc = np.float32(c[a]) - (oa if np.ndim(oa) == 0 else oa[sl])
+        m = oc * inv[a][sl]
+        r = np.float32(h[a]) * ainv[a][sl]
+        if tn is None:
+            tn, tf = m - r, m + r
+        else:
+            np.maximum(tn, m - r, out=tn)
+            np.minimum(tf, m + r, out=tf)
+    return tn, tf
+
+
+def _cast_soa(scene, ox, oy, oz, dx, dy, dz, windows=None):
+    """Nearest hit (distance, face id) of rays given as separate component arrays of equal shape."""
+    inv_x, ainv_x = _prep_dirs(dx)
+    inv_y, ainv_y = _prep_dirs(dy)
+    inv_z, ainv_z = _prep_dirs(dz)
+    inv, ainv = (inv_x, inv_y, inv_z), (ainv_x, ainv_y, ainv_z)
+    best = np.full(dx.shape, np.inf, np.float32)
+    bbox = np.full(dx.shape, -1, np.int32)
+    full = (slice(None),) * dx.ndim
     for b in range(scene.num_boxes):
-        if rects is not None and rects[b] is not None:
-            x0, y0, x1, y1 = rects[b]
-            idx = np.flatnonzero((pix[:, 0] >= x0) & (pix[:, 0] <= x1) & (pix[:, 1] >= y0) & (pix[:, 1] <= y1))
-            if len(idx) == 0:
-                continue
-            iv = inv[idx]
-            oo = o[idx] if per_ray else o
-        else:
-            idx = None
-            iv = inv
-            oo = o
-        with np.errstate(invalid="ignore"):
-            t1 = (scene.lo[b].astype(np.float32) - oo) * iv
-            t2 = (scene.hi[b].astype(np.float32) - oo) * iv
-            tn = np.minimum(t1, t2).max(axis=1)
-            tf = np.maximum(t1, t2).min(axis=1)
-        cur = best if idx is None else best[idx]
-        hit = (tn <= tf) & (tn > 1e-4) & (tn < cur)
-        if idx is None:
-            best[hit] = tn[hit]
-            bbox[hit] = b
-        else:
-            hidx = idx[hit]
-            best[hidx] = tn[hit]
-            bbox[hidx] = b
-    oz = o[:, 2] if per_ray else o[2]
+        sl = full if windows is None else windows[b]
+        if sl is None:
+            continue
+        tn, tf = _slabs(scene, b, ox, oy, oz, inv, ainv, sl)
+        bv = best[sl]
+        hit = (tn <= tf) & (tn > 1e-4) & (tn < bv)
+        bv[hit] = tn[hit]
+        bbox[sl][hit] = b
     with np.errstate(divide="ignore", invalid="ignore"):
-        tg = -oz / d[:, 2]
-    g = (d[:, 2] < 0) & (tg > 0) & (tg < best)
+        tg = -oz / dz
+    g = (dz < 0) & (tg > 0) & (tg < best)
     best[g] = tg[g]
-    face = np.full(n, SKY, np.int64)
-    face[g] = scene.ground_face
-    hb = (~g) & (bbox >= 0)
-    if hb.any():
-        ii = np.flatnonzero(hb)
-        p = (o[ii] if per_ray else o) + best[ii, None] * d[ii]
-        b = bbox[ii]
-        dist = np.empty((len(ii), 6), np.float32)
-        dist[:, 0::2] = np.abs(p - scene.lo[b])
-        dist[:, 1::2] = np.abs(p - scene.hi[b])
-        face[ii] = 6 * b + np.argmin(dist, axis=1)
+    face = np.full(dx.shape, SKY, np.int32)
+    gi = np.flatnonzero(g)
+    if len(gi):
+        gx = (ox if np.ndim(ox) == 0 else ox.ravel()[gi]) + tg.ravel()[gi] * dx.ravel()[gi]
+        gy = (oy if np.ndim(oy) == 0 else oy.ravel()[gi]) + tg.ravel()[gi] * dy.ravel()[gi]
+        outer = np.maximum(np.abs(gx), np.abs(gy)) >= INNER_HALF
+        face.ravel()[gi] = scene.ground_face + outer
+    hb = np.flatnonzero((~g) & (bbox >= 0))
+    if len(hb):
+        b = bbox.ravel()[hb]
+        t = best.ravel()[hb]
+        dist = np.empty((6, len(hb)), np.float32)
+        for a, (oa, da) in enumerate(((ox, dx), (oy, dy), (oz, dz))):
+            pa = (oa if np.ndim(oa) == 0 else oa.ravel()[hb]) + t * da.ravel()[hb]
+            dist[2 * a] = np.abs(pa - scene.lo[b, a])
+            dist[2 * a + 1] = np.abs(pa - scene.hi[b, a])
+        face.ravel()[hb] = 6 * b + np.argmin(dist, axis=0)
     best[face == SKY] = np.inf
     return best, face
 
 
-def _sample_texture(scene, face, p, footprint):
-    """Trilinear mip-mapped lookup of RGB albedo + emission at hit points (float32, 0..1)."""
-    o = scene.face_origin[face]
-    rel = p - o
+def cast_rays(scene: Scene, origins, dirs):
+    """First hit of each ray: (distance along the unit direction, face id, -1 for sky)."""
+    d = np.asarray(dirs, np.float32).reshape(-1, 3)
+    o = np.asarray(origins, np.float32)
+    if o.ndim == 1:
+        ox, oy, oz = (np.float32(v) for v in o)
+    else:
+        o = np.broadcast_to(o.reshape(-1, 3), d.shape)
+        ox, oy, oz = (np.ascontiguousarray(o[:, a]) for a in range(3))
+    return _cast_soa(scene, ox, oy, oz, *(np.ascontiguousarray(d[:, a]) for a in range(3)))
+
+
+def _occluded(scene, P, D, maxdist):
+    """Whether anything lies on the segment from each point P along unit D up to ``maxdist``."""
+    P = np.asarray(P, np.float32)
+    D = np.asarray(D, np.float32)
+    ox, oy, oz = (np.ascontiguousarray(P[:, a]) for a in range(3))
+    inv, ainv = zip(*(_prep_dirs(np.ascontiguousarray(D[:, a])) for a in range(3)))
+    occ = np.zeros(len(P), bool)
+    full = (slice(None),)
+    for b in range(scene.num_boxes):
+        tn, tf = _slabs(scene, b, ox, oy, oz, inv, ainv, full)
+        occ |= (tn <= tf) & (tf > 1e-3) & (tn < maxdist)
+    return occ
+
+
+def _bilinear_lm(scene, face, u_m, v_m, table):
+    sp = np.where(face > scene.ground_face, 4 * LIGHTMAP_TEXEL, LIGHTMAP_TEXEL).astype(np.float32)
+    bottom = (face % 6 == 4) & (face < scene.ground_face)
+    if bottom.any():
+        sp[bottom] = scene.face_size[face[bottom]].max(axis=1)
+    x = u_m / sp
+    y = v_m / sp
+    w = scene.lm_w[face]
+    h = scene.lm_h[face]
+    x0 = np.clip(np.floor(x), 0, w - 2).astype(np.int64)
+    y0 = np.clip(np.floor(y), 0, h - 2).astype(np.int64)
+    fx = np.clip(x - x0, 0, 1).astype(np.float32)
+    fy = np.clip(y - y0, 0, 1).astype(np.float32)
+    i00 = scene.lm_base[face] + y0 * w + x0
+    if table.ndim == 2:
+        fx, fy = fx[:, None], fy[:, None]
+    return ((table[i00] * (1 - fx) + table[i00 + 1] * fx) * (1 - fy)
+            + (table[i00 + w] * (1 - fx) + table[i00 + w + 1] * fx) * fy)
+
+
+def _sample_texture(scene, face, u_m, v_m, footprint):
+    """Trilinear mip-mapped lookup of (RGB albedo, emission) at face coordinates in metres, 0..1."""
     texel = scene.face_texel[face]
-    uu = np.einsum("ij,ij->i", rel, scene.face_u[face]) / texel
-    vv = np.einsum("ij,ij->i", rel, scene.face_v[face]) / texel
+    uu = u_m / texel
+    vv = v_m / texel
     nlev = scene.level_base.shape[1]
     lod = np.clip(np.log2(np.maximum(footprint / texel, 1e-6)), 0, nlev - 1)
-    l0 = np.floor(lod).astype(np.int64)
-    wl = (lod - l0).astype(np.float32)[:, None]
+    l0 = lod.astype(np.int64)
+    wl = (lod - l0).astype(np.float32)
     l1 = np.minimum(l0 + 1, nlev - 1)
-    out = None
+    out = np.zeros((len(face), 4), np.float32)
     for lev, wgt in ((l0, 1 - wl), (l1, wl)):
-        scale = np.exp2(-lev.astype(np.float32))
+        scale = np.exp2(-lev).astype(np.float32)
         x = uu * scale - 0.5
         y = vv * scale - 0.5
         x0 = np.floor(x)
         y0 = np.floor(y)
-        fx = (x - x0)[:, None]
-        fy = (y - y0)[:, None]
+        fx = x - x0
+        fy = y - y0
         w = scene.level_w[face, lev]
         h = scene.level_h[face, lev]
         base = scene.level_base[face, lev]
-        xi0 = np.clip(x0.astype(np.int64), 0, w - 1)
-        xi1 = np.clip(x0.astype(np.int64) + 1, 0, w - 1)
-        yi0 = np.clip(y0.astype(np.int64), 0, h - 1) * w + base
-        yi1 = np.clip(y0.astype(np.int64) + 1, 0, h - 1) * w + base
+        xi = x0.astype(np.int64)
+        yi = y0.astype(np.int64)
+        xi0 = np.clip(xi, 0, w - 1)
+        xi1 = np.clip(xi + 1, 0, w - 1)
+        yi0 = np.clip(yi, 0, h - 1) * w + base
+        yi1 = np.clip(yi + 1, 0, h - 1) * w + base
         a = scene.atlas
-        c = (a[yi0 + xi0] * ((1 - fx) * (1 - fy)) + a[yi0 + xi1] * (fx * (1 - fy))
-             + a[yi1 + xi0] * ((1 - fx) * fy) + a[yi1 + xi1] * (fx * fy))
-        c *= wgt
-        out = c if out is None else out + c
-    return out * np.float32(1 / 255)
+        for idx, wt in ((yi0 + xi0, (1 - fx) * (1 - fy)), (yi0 + xi1, fx * (1 - fy)),
+                        (yi1 + xi0, (1 - fx) * fy), (yi1 + xi1, fx * fy)):
+            tap = a[idx].view(np.uint8).reshape(-1, 4)
+            out += tap * (wt * wgt * np.float32(1 / 255))[:, None]
+    return out
 
 
-DAY_HORIZON = np.array([0.80, 0.86, 0.94], np.float32)
-DAY_ZENITH = np.array([0.33, 0.52, 0.86], np.float32)
-NIGHT_HORIZON = np.array([0.045, 0.05, 0.08], np.float32)
-NIGHT_ZENITH = np.array([0.005, 0.008, 0.02], np.float32)
-LAMP_COLOR = np.array([1.0, 0.72, 0.42], np.float32)
-WINDOW_COLOR = np.array([1.0, 0.82, 0.55], np.float32)
-
-
-def _shade(scene, origin, d, dist, face, pixel_angle, condition):
-    """Linear-ish RGB radiance of each ray (day: sun + sky; night: ambient, lamps, lit windows)."""
-    n = len(d)
+def _shade(scene, origin, dx, dy, dz, dist, face, pixel_angle, condition):
+    """RGB of each ray (1-D arrays): day = sun with baked shadows + sky; night = ambient, lamps, windows."""
+    n = len(dx)
     col = np.empty((n, 3), np.float32)
     sky = face == SKY
-    up = np.clip(d[sky, 2], 0, 1)[:, None]
-    if condition == "night":
-        col[sky] = NIGHT_HORIZON * (1 - up) + NIGHT_ZENITH * up
-    else:
-        col[sky] = DAY_HORIZON * (1 - np.sqrt(up)) + DAY_ZENITH * np.sqrt(up)
+    if sky.any():
+        up = np.clip(dz[sky], 0, 1)[:, None]
+        if condition == "night":
+            col[sky] = NIGHT_HORIZON * (1 - up) + NIGHT_ZENITH * up
+        else:
+            up = np.sqrt(up)
+            col[sky] = DAY_HORIZON * (1 - up) + DAY_ZENITH * up
     ii = np.flatnonzero(~sky)
     if len(ii) == 0:
         return col
     f = face[ii]
-    dd = d[ii]
     r = dist[ii]
-    p = origin + r[:, None] * dd
+    ddx, ddy, ddz = dx[ii], dy[ii], dz[ii]
+    px = origin[0] + r * ddx
+    py = origin[1] + r * ddy
+    pz = origin[2] + r * ddz
     nrm = scene.face_normal[f]
-    cos = np.abs(np.einsum("ij,ij->i", nrm, dd))
+    cos = np.abs(nrm[:, 0] * ddx + nrm[:, 1] * ddy + nrm[:, 2] * ddz)
+    ua = scene.face_ua[f]
+    va = scene.face_va[f]
+    u_m = ua[:, 0] * px + ua[:, 1] * py + ua[:, 2] * pz + ua[:, 3]
+    v_m = va[:, 0] * px + va[:, 1] * py + va[:, 2] * pz + va[:, 3]
     footprint = r * pixel_angle / np.maximum(cos, 0.02) ** 0.7
-    tex = _sample_texture(scene, f, p, footprint)
+    tex = _sample_texture(scene, f, u_m, v_m, footprint)
     alb = tex[:, :3]
     if condition == "night":
-        alb = alb * alb
-        light = np.empty((len(ii), 3), np.float32)
-        light[:] = np.array([0.035, 0.045, 0.075], np.float32)
-        for lp in scene.lamps.astype(np.float32):
-            v = lp - p
-            d2 = np.einsum("ij,ij->i", v, v)
-            ndl = np.maximum(np.einsum("ij,ij->i", nrm, v), 0) / np.sqrt(d2)
-            light += (LAMP_COLOR * 9.0) * (ndl / (d2 + 1.0))[:, None]
-        c = alb * light + (tex[:, 3:4] ** 1.5) * WINDOW_COLOR * (0.35 + 0.65 * tex[:, :3])
+        light = _bilinear_lm(scene, f, u_m, v_m, scene.lm_night) + NIGHT_AMBIENT
+        c = alb * alb * light + (tex[:, 3:4] ** 1.5) * WINDOW_COLOR * (0.35 + 0.65 * alb)
         fog = np.exp(-r / 180.0)[:, None]
         col[ii] = c * fog + NIGHT_HORIZON * (1 - fog)
     else:
-        sun = scene.sun.astype(np.float32)
-        s = 0.55 + 0.5 * np.maximum(nrm @ sun, 0)
-        c = alb * s[:, None]
+        sun = _bilinear_lm(scene, f, u_m, v_m, scene.lm_day)
+        c = alb * (0.5 + 0.55 * sun)[:, None]
         fog = np.exp(-r / 400.0)[:, None]
         col[ii] = c * fog + DAY_HORIZON * (1 - fog)
     return col
 
 
-def _box_rects(scene, R, t, K, width, height):
-    rects = []
+def _box_windows(scene, R, t, K, width, height):
+    """Per box, the (rows, cols) slice of the image it can cover, None if off-screen."""
+    out = []
+    full = (slice(0, height), slice(0, width))
     for lo, hi in zip(scene.lo, scene.hi):
         c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         pc = c @ R.T + t
         if np.any(pc[:, 2] < 0.05):
-            rects.append(None)
+            out.append(None if np.all(pc[:, 2] < 0) else full)
             continue
         uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        x0, y0 = uv.min(0) - 1
-        x1, y1 = uv.max(0) + 1
-        if x1 < 0 or y1 < 0 or x0 > width or y0 > height:
-            rects.append((1, 1, 0, 0))
-        else:
-            rects.append((x0, y0, x1, y1))
-    return rects
+        x0, y0 = np.floor(uv.min(0)).astype(int) - 1
+        x1, y1 = np.ceil(uv.max(0)).astype(int) + 1
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
+        out.append((slice(y0, y1), slice(x0, x1)) if x0 < x1 and y0 < y1 else None)
+    return out
 
 
 def render_view(scene: Scene, R, t, K, width: int, height: int, condition: str = "day", rng=None,
@@ -714,8 +881,9 @@ def render_view(scene: Scene, R, t, K, width: int, height: int, condition: str =
     """Render the scene from world-to-camera pose (R, t) with pinhole K as an (H, W, 3) uint8 RGB image.
 
     Geometry edges are 2x2 supersampled and textures trilinearly mip-mapped. ``condition`` is "day" or
-    "night" (dark, colour cast, lamps, noise). With ``return_depth``/``return_ids`` also returns the
-    camera-frame z depth of each pixel centre (inf for sky) and the face id map.
+    "night" (dark, colour cast, lamps, noise); ``rng`` drives exposure and noise (default: seed 0).
+    With ``return_depth``/``return_ids`` also returns the camera-frame z depth of each pixel centre
+    (inf for sky) and the face id map (see :class:`Scene`).
     """
     if condition not in ("day", "night"):
         raise ValueError(f"unknown condition {condition!r}")
@@ -723,25 +891,22 @@ def render_view(scene: Scene, R, t, K, width: int, height: int, condition: str =
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
     K = np.asarray(K, np.float64)
-    C = (-R.T @ t).astype(np.float32)
-    Rt = R.T.astype(np.float32)
+    C = -R.T @ t
+    o = tuple(np.float32(v) for v in C)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     pixel_angle = np.float32(1.0 / np.sqrt(fx * fy))
-    rects = _box_rects(scene, R, t, K, width, height)
+    Rf = R.astype(np.float32)
 
-    def trace(u, v):
-        dc = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], 1).astype(np.float32)
-        norm = np.linalg.norm(dc, axis=1)
-        dw = (dc @ Rt.T) / norm[:, None]
-        dist, face = cast_rays(scene, C, dw, np.stack([u, v], 1), rects)
-        return dc, norm, dw, dist, face
+    def directions(xc, yc):
+        norm = np.sqrt(xc * xc + yc * yc + 1)
+        return [(Rf[0, a] * xc + Rf[1, a] * yc + Rf[2, a]) / norm for a in range(3)], norm
 
-    jj, ii = np.mgrid[0:height, 0:width]
-    u = (ii.ravel() + 0.5).astype(np.float32)
-    v = (jj.ravel() + 0.5).astype(np.float32)
-    dc, norm, dw, dist, face = trace(u, v)
-    col = _shade(scene, C, dw, dist, face, pixel_angle, condition)
-    ids = face.reshape(height, width)
+    xc = ((np.arange(width, dtype=np.float64) + 0.5 - cx) / fx).astype(np.float32)[None, :]
+    yc = ((np.arange(height, dtype=np.float64) + 0.5 - cy) / fy).astype(np.float32)[:, None]
+    xc, yc = np.broadcast_arrays(xc, yc)
+    (dx, dy, dz), norm = directions(xc, yc)
+    dist, ids = _cast_soa(scene, *o, dx, dy, dz, _box_windows(scene, R, t, K, width, height))
+    col = _shade(scene, o, dx.ravel(), dy.ravel(), dz.ravel(), dist.ravel(), ids.ravel(), pixel_angle, condition)
     edge = np.zeros((height, width), bool)
     dh = ids[:, 1:] != ids[:, :-1]
     dv = ids[1:, :] != ids[:-1, :]
@@ -751,18 +916,20 @@ def render_view(scene: Scene, R, t, K, width: int, height: int, condition: str =
     edge[:-1, :] |= dv
     e = np.flatnonzero(edge.ravel())
     if len(e):
-        acc = np.zeros((len(e), 3), np.float32)
-        for du, dv_ in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
-            _, _, dws, ds, fs = trace(u[e] + du, v[e] + dv_)
-            acc += _shade(scene, C, dws, ds, fs, pixel_angle * 0.5, condition)
-        col[e] = acc * 0.25
+        offs = np.array([-0.25, 0.25], np.float32)
+        su = np.concatenate([xc.ravel()[e] + du / np.float32(fx) for du in offs for _ in offs])
+        sv = np.concatenate([yc.ravel()[e] + dv_ / np.float32(fy) for _ in offs for dv_ in offs])
+        (sx, sy, sz), _ = directions(su, sv)
+        sd, sf = _cast_soa(scene, *o, sx, sy, sz)
+        sc = _shade(scene, o, sx, sy, sz, sd, sf, pixel_angle * 0.5, condition)
+        col[e] = sc.reshape(4, len(e), 3).mean(axis=0)
     img = col.reshape(height, width, 3)
-    depth = (dist / norm).reshape(height, width)
+    depth = dist / norm
     if condition == "night":
-        img = _night_post(scene, img, depth, R, t, K, rng)
+        img = _night_post(scene, img, R, t, K, rng)
     else:
         img = img * np.float32(rng.uniform(0.92, 1.08)) * rng.uniform(0.97, 1.03, 3).astype(np.float32)
-        img = img + rng.normal(0, 1.0 / 255, img.shape).astype(np.float32)
+        img += rng.normal(0, 1.0 / 255, img.shape).astype(np.float32)
     out = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
     extra = []
     if return_depth:
@@ -772,11 +939,11 @@ def render_view(scene: Scene, R, t, K, width: int, height: int, condition: str =
     return (out, *extra) if extra else out
 
 
-def _night_post(scene, img, depth, R, t, K, rng):
-    """Lamp glows, exposure, gamma, colour cast, blur and shot + read noise."""
+def _night_post(scene, img, R, t, K, rng):
+    """Visible lamp glows, exposure, tone curve, colour cast, slight blur, shot + read noise."""
     h, w = img.shape[:2]
     f = np.sqrt(K[0, 0] * K[1, 1])
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    C = -R.T @ t
     for lp in scene.lamps:
         pc = R @ lp + t
         if pc[2] < 0.3:
@@ -785,27 +952,25 @@ def _night_post(scene, img, depth, R, t, K, rng):
         v = K[1, 1] * pc[1] / pc[2] + K[1, 2]
         sig = max(1.0, f * 0.12 / pc[2])
         rad = 6 * sig
-        if u < -rad or v < -rad or u > w + rad or v > h + rad:
-            continue
-        C = -R.T @ t
-        dvec = lp - C
-        dn = np.linalg.norm(dvec)
-        dist, _ = cast_rays(scene, C, (dvec / dn)[None])
-        if dist[0] < dn - 0.3:
-            continue
         x0, x1 = int(max(0, u - rad)), int(min(w, u + rad + 1))
         y0, y1 = int(max(0, v - rad)), int(min(h, v + rad + 1))
         if x0 >= x1 or y0 >= y1:
             continue
-        r2 = ((xx[y0:y1, x0:x1] + 0.5 - u) ** 2 + (yy[y0:y1, x0:x1] + 0.5 - v) ** 2) / (sig * sig)
-        glow = 4.0 * np.exp(-0.5 * r2 * 4) + 0.25 * np.exp(-0.5 * r2 / 4)
+        dvec = lp - C
+        dn = np.linalg.norm(dvec)
+        if _occluded(scene, C[None], (dvec / dn)[None], np.array([dn - 0.3]))[0]:
+            continue
+        gx = (np.arange(x0, x1, dtype=np.float32) + 0.5 - u) ** 2
+        gy = (np.arange(y0, y1, dtype=np.float32) + 0.5 - v) ** 2
+        r2 = (gy[:, None] + gx[None, :]) / (sig * sig)
+        glow = 4.0 * np.exp(-2.0 * r2) + 0.25 * np.exp(-0.125 * r2)
         img[y0:y1, x0:x1] += glow[..., None] * LAMP_COLOR
-    exposure = rng.uniform(0.7, 1.1)
+    exposure = rng.uniform(0.65, 1.0)
     cast = np.array([[1.08, 0.97, 0.82], [0.86, 0.96, 1.18]][int(rng.integers(0, 2))], np.float32)
     cast = cast * rng.uniform(0.95, 1.05, 3).astype(np.float32)
     lin = np.clip(img * np.float32(exposure) * cast, 0, 4)
     lin = lin / (1 + lin * 0.35)
-    disp = np.power(lin, 1 / 2.2, dtype=np.float32)
-    disp = cv2.GaussianBlur(disp, (0, 0), 0.7)
-    sd = np.sqrt(0.0025 * np.clip(disp, 0, 1) + (3.5 / 255) ** 2)
+    disp = np.power(lin, np.float32(1 / 2.2))
+    disp = cv2.GaussianBlur(disp, (0, 0), NIGHT_BLUR)
+    sd = np.sqrt(NIGHT_SHOT * np.clip(disp, 0, 1) + np.float32(NIGHT_READ) ** 2)
     return disp + sd * rng.standard_normal(disp.shape, dtype=np.float32)
