@@ -2,13 +2,16 @@
 
 Key ``names_to_pair(name0, name1)`` (``/`` separator, nested groups); ``matches0`` (N0,) int32 with -1 for
 unmatched and ``matching_scores0`` (N0,) float32. Readers also accept hloc's legacy ``_`` keys. Resumes by
-skipping pairs already stored (in either order).
+skipping pairs already stored (in either order). ``batch_size > 1`` stacks pairs of equal input shapes into
+one forward, reading the next batch and writing the last one in background threads; the stored matches are
+the same as one pair at a time.
 """
 from __future__ import annotations
 
 import argparse
 import logging
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +69,11 @@ class FeatureCache:
             self.cache.popitem(last=False)
         return feats
 
+    def signature(self, name: str) -> tuple:
+        """What must be equal for two images' features to be stacked: shapes of every array and the image size."""
+        group = self.file[name]
+        return tuple((k, group[k].shape) for k in sorted(group.keys())) + (tuple(group["image_size"][()]),)
+
     def close(self):
         self.file.close()
 
@@ -83,6 +91,33 @@ def pair_inputs(f0: dict, f1: dict, K0: np.ndarray | None = None, K1: np.ndarray
     return data
 
 
+def collate(items: list[dict]) -> dict:
+    """One matcher input for several pairs of equal shapes (``pair_inputs`` of each), stacked along the batch."""
+    if len(items) == 1:
+        return items[0]
+    out = {}
+    for key, value in items[0].items():
+        if key.startswith("image") and not key.startswith("image_size"):
+            out[key] = value.expand(len(items), *value.shape[1:])
+        else:
+            out[key] = torch.cat([item[key] for item in items])
+    return out
+
+
+def batch_pairs(pairs: list[tuple[str, str]], cache: FeatureCache, intrinsics: dict | None,
+                batch_size: int) -> list[list[tuple[str, str]]]:
+    """Pairs bucketed by input shapes (and whether both intrinsics are known), in chunks of ``batch_size``."""
+    buckets: dict[tuple, list[tuple[str, str]]] = {}
+    signatures: dict[str, tuple] = {}
+    for a, b in pairs:
+        for n in (a, b):
+            if n not in signatures:
+                signatures[n] = cache.signature(n)
+        calibrated = bool(intrinsics) and intrinsics.get(a) is not None and intrinsics.get(b) is not None
+        buckets.setdefault((signatures[a], signatures[b], calibrated), []).append((a, b))
+    return [group[i:i + batch_size] for group in buckets.values() for i in range(0, len(group), batch_size)]
+
+
 def check_names(pairs: list[tuple[str, str]], feature_names: set[str], pairs_path: Path, features: Path) -> None:
     missing = sorted({n for p in pairs for n in p if n not in feature_names})
     if missing:
@@ -91,8 +126,11 @@ def check_names(pairs: list[tuple[str, str]], feature_names: set[str], pairs_pat
 
 
 def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overwrite: bool = False,
-         intrinsics: dict[str, np.ndarray] | None = None, device: str = "cpu") -> Path:
-    """Match every pair of ``pairs_path`` with the matcher ``conf`` (``{'name': ..., **params}``)."""
+         intrinsics: dict[str, np.ndarray] | None = None, device: str = "cpu", batch_size: int = 1) -> Path:
+    """Match every pair of ``pairs_path`` with the matcher ``conf`` (``{'name': ..., **params}``).
+
+    ``batch_size`` > 1 runs up to that many pairs of equal input shapes per forward (see the module doc).
+    """
     conf = dict(conf)
     name = conf.pop("name")
     model = matchers.get(name)(conf).eval().to(device)
@@ -105,17 +143,20 @@ def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overw
     cache = FeatureCache(features)
     n_matches = 0
     try:
-        for a, b in tqdm(todo, desc=f"match ({name})", unit="pair", disable=not todo):
-            K0 = intrinsics.get(a) if intrinsics else None
-            K1 = intrinsics.get(b) if intrinsics else None
-            data = pair_inputs(cache(a), cache(b), K0, K1)
-            data = {k: (v.to(device) if not k.startswith("image") else v) for k, v in data.items()}
-            with torch.no_grad():
-                pred = model(data)
-            m0 = pred["matches0"][0].cpu().numpy().astype(np.int32)
-            s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
-            n_matches += int((m0 > -1).sum())
-            writer.add(names_to_pair(a, b), {"matches0": m0, "matching_scores0": s0})
+        if batch_size > 1:
+            n_matches = _match_batched(model, todo, cache, writer, intrinsics, device, batch_size, name)
+        else:
+            for a, b in tqdm(todo, desc=f"match ({name})", unit="pair", disable=not todo):
+                K0 = intrinsics.get(a) if intrinsics else None
+                K1 = intrinsics.get(b) if intrinsics else None
+                data = pair_inputs(cache(a), cache(b), K0, K1)
+                data = {k: (v.to(device) if not k.startswith("image") else v) for k, v in data.items()}
+                with torch.no_grad():
+                    pred = model(data)
+                m0 = pred["matches0"][0].cpu().numpy().astype(np.int32)
+                s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
+                n_matches += int((m0 > -1).sum())
+                writer.add(names_to_pair(a, b), {"matches0": m0, "matching_scores0": s0})
     finally:
         writer.flush()
         cache.close()
@@ -125,6 +166,43 @@ def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overw
     return Path(matches_path)
 
 
+def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writer: H5Writer,
+                   intrinsics: dict | None, device: str, batch_size: int, name: str) -> int:
+    """The batched loop of ``main``: one reader and one writer thread around the forward; returns #matches."""
+    batches = batch_pairs(todo, cache, intrinsics, batch_size)
+
+    def load(batch):
+        items = [pair_inputs(cache(a), cache(b), *((intrinsics.get(a), intrinsics.get(b)) if intrinsics
+                                                    else (None, None))) for a, b in batch]
+        return {k: (v.to(device) if not k.startswith("image") else v) for k, v in collate(items).items()}
+
+    def store(batch, m0, s0):
+        for i, (a, b) in enumerate(batch):
+            writer.add(names_to_pair(a, b), {"matches0": m0[i], "matching_scores0": s0[i]})
+        return int((m0 > -1).sum())
+
+    n_matches = 0
+    written = None
+    with ThreadPoolExecutor(1, "match-read") as reader, ThreadPoolExecutor(1, "match-write") as writing, \
+            tqdm(total=len(todo), desc=f"match ({name}, batch {batch_size})", unit="pair", disable=not todo) as bar:
+        loading = reader.submit(load, batches[0]) if batches else None
+        for i, batch in enumerate(batches):
+            data = loading.result()
+            if i + 1 < len(batches):
+                loading = reader.submit(load, batches[i + 1])
+            with torch.no_grad():
+                pred = model(data)
+            m0 = pred["matches0"].cpu().numpy().astype(np.int32)
+            s0 = pred["matching_scores0"].cpu().numpy().astype(np.float32)
+            if written is not None:
+                n_matches += written.result()
+            written = writing.submit(store, batch, m0, s0)
+            bar.update(len(batch))
+        if written is not None:
+            n_matches += written.result()
+    return n_matches
+
+
 def _cli() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pairs", type=Path, required=True)
@@ -132,9 +210,11 @@ def _cli() -> None:
     parser.add_argument("--matches", type=Path, required=True)
     parser.add_argument("--matcher", default="nearest_neighbor")
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--batch_size", type=int, default=1, help="pairs of equal shapes per forward")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    main({"name": args.matcher}, args.pairs, args.features, args.matches, args.overwrite)
+    main({"name": args.matcher}, args.pairs, args.features, args.matches, args.overwrite,
+         batch_size=args.batch_size)
 
 
 if __name__ == "__main__":

@@ -40,16 +40,20 @@ def weighted_eight_point(xs: Tensor, weights: Tensor) -> Tensor:
         (B, 3, 3) unit-Frobenius-norm ``E``: the eigenvector of the smallest
         eigenvalue of ``X^T diag(w) X`` reshaped row-major. As released, no
         rank-2 projection and no Hartley normalisation are applied. The sign is
-        arbitrary.
+        arbitrary. On the CPU each sample is solved on its own (2-D ``mm`` and
+        ``eigh``), so its E is bit-identical whatever it is batched with; other
+        devices keep one batched ``eigh``.
     """
     if xs.dim() != 3 or xs.shape[-1] != 4:
         raise ValueError(f"xs must be (B, N, 4), got {tuple(xs.shape)}")
     if weights.shape != xs.shape[:2]:
         raise ValueError(f"weights must be (B, N) = {tuple(xs.shape[:2])}, got {tuple(weights.shape)}")
     X = _eight_point_rows(xs)
-    XwX = X.transpose(1, 2) @ (weights.unsqueeze(-1) * X)
-    _, v = torch.linalg.eigh(XwX)
-    e = v[..., 0]
+    wX = weights.unsqueeze(-1) * X
+    if xs.device.type == "cpu" and X.shape[0] > 0:
+        e = torch.stack([torch.linalg.eigh(X[i].T @ wX[i])[1][:, 0] for i in range(X.shape[0])])
+    else:
+        e = torch.linalg.eigh(X.transpose(1, 2) @ wX)[1][..., 0]
     e = e / torch.linalg.norm(e, dim=-1, keepdim=True)
     return e.reshape(-1, 3, 3)
 

@@ -1,0 +1,95 @@
+"""The benchmark runs end to end on tiny sizes, and the batched match stage stores what one pair at a time does."""
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from loc_pipeline import bench, match
+from loc_pipeline.io import write_pairs
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_quick_writes_json_and_markdown_outside_docs(tmp_path):
+    before = bench.DOCS.read_bytes() if bench.DOCS.exists() else None
+    docs = tmp_path / "benchmarks.md"
+    docs.write_text("# Benchmarks\n")
+    assert bench.main(["--quick", "--out", str(tmp_path / "out"), "--docs", str(docs)]) == 0
+    result = json.loads((tmp_path / "out" / "bench.json").read_text())
+    assert {r["matcher"] for r in result["matchers"]} == set(bench.MATCHERS)
+    assert all(r["n"] == 64 and r["single"]["ms_per_pair"] > 0 and r["single"]["gflop_per_pair"] > 0
+               for r in result["matchers"] if r["matcher"] != "nearest_neighbor")
+    assert {r["method"] for r in result["ransac"]} <= {"opencv", "pycolmap"} and result["ransac"]
+    assert all(r["same_matches0"] for r in result["match_stage"]["rows"])
+    assert result["gemm"]["best_flops"] > 0 and result["machine"]["threads"] == 1
+    text = (tmp_path / "out" / "bench.md").read_text()
+    assert "| lecot | 64 |" in text and "--quick" in text and "GFLOP/s" in text
+    assert docs.read_text() == "# Benchmarks\n\n" + text
+    assert (bench.DOCS.read_bytes() if bench.DOCS.exists() else None) == before
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
+def test_cuda_without_gpu_is_a_clear_error(tmp_path, capsys):
+    assert bench.main(["--device", "cuda", "--quick", "--out", str(tmp_path)]) == 2
+    assert "no CUDA GPU" in capsys.readouterr().err
+    assert not (tmp_path / "bench.json").exists()
+
+
+def features(path, sizes):
+    """Synthetic two-view features: images of equal and of different keypoint counts and image sizes."""
+    with h5py.File(path, "w") as f:
+        for i, (n, size) in enumerate(sizes):
+            pair = bench.two_view_pair(n, seed=i // 2)
+            g = f.create_group(f"img{i}.jpg")
+            g["keypoints"] = pair[f"keypoints{i % 2}"] * np.float32(size[0] / bench.IMAGE_SIZE[0])
+            g["descriptors"] = pair[f"descriptors{i % 2}"]
+            g["scores"] = np.ones(n, np.float32)
+            g["image_size"] = np.array(size, np.int64)
+    return [f"img{i}.jpg" for i in range(len(sizes))]
+
+
+@pytest.mark.parametrize("name", ["nearest_neighbor", "lecot", "oanet", "cne"])
+def test_batched_match_stage_equals_one_pair_at_a_time(tmp_path, name):
+    sizes = [(96, (640, 480))] * 4 + [(80, (640, 480)), (96, (800, 600))]
+    names = features(tmp_path / "f.h5", sizes)
+    pairs_path = write_pairs(tmp_path / "pairs.txt", [(a, b) for i, a in enumerate(names) for b in names[i + 1:]])
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    intrinsics = {n: K for n in names[:3]}
+    conf = {"name": name} if name == "nearest_neighbor" else {"name": name, "weights": "random"}
+    stored = {}
+    for batch_size in (1, 4):
+        torch.manual_seed(0)
+        out = tmp_path / f"m{batch_size}.h5"
+        match.main(conf, pairs_path, tmp_path / "f.h5", out, intrinsics=intrinsics, batch_size=batch_size)
+        stored[batch_size] = bench.read_matches(out)
+        with h5py.File(out) as f:
+            stored[batch_size, "scores"] = {k: f[k.replace("matches0", "matching_scores0")][()]
+                                            for k in stored[batch_size]}
+    assert len(stored[1]) == 15 and stored[1].keys() == stored[4].keys()
+    for key in stored[1]:
+        np.testing.assert_array_equal(stored[4][key], stored[1][key], err_msg=key)
+        np.testing.assert_allclose(stored[4, "scores"][key], stored[1, "scores"][key], atol=5e-3, rtol=0, err_msg=key)
+    if name == "nearest_neighbor":
+        assert sum((m > -1).sum() for m in stored[1].values()) > 100
+
+
+def test_batches_group_equal_shapes_and_calibration(tmp_path):
+    sizes = [(96, (640, 480))] * 4 + [(80, (640, 480)), (96, (800, 600))]
+    names = features(tmp_path / "f.h5", sizes)
+    cache = match.FeatureCache(tmp_path / "f.h5")
+    try:
+        pairs = [(names[0], names[1]), (names[0], names[2]), (names[1], names[2]), (names[0], names[4]),
+                 (names[0], names[5]), (names[2], names[3])]
+        batches = match.batch_pairs(pairs, cache, {n: np.eye(3) for n in names[:3]}, batch_size=2)
+    finally:
+        cache.close()
+    assert sorted(map(len, batches)) == [1, 1, 1, 1, 2]
+    assert [(names[0], names[1]), (names[0], names[2])] in batches
