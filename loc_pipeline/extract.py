@@ -130,8 +130,11 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
     writer.finalize()
     logger.info("extract: %d images (%d new, %d already done, %d skipped unreadable, %d without keypoints) -> %s",
                 len(names), len(todo) - len(skipped), len(names) - len(todo), len(skipped), empty, feature_path)
+    skipped_file = Path(feature_path).with_name(Path(feature_path).stem + "_skipped.txt")
     if skipped:
-        (Path(feature_path).with_name(Path(feature_path).stem + "_skipped.txt")).write_text("\n".join(skipped) + "\n")
+        skipped_file.write_text("\n".join(skipped) + "\n")
+    elif todo:
+        skipped_file.unlink(missing_ok=True)
     return Path(feature_path)
 
 

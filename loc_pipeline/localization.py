@@ -156,14 +156,27 @@ def main(reference_sfm: Path, queries: list[tuple[str, pycolmap.Camera]], pairs_
             done[query] = entry
     entries = [done[q] for q, _ in queries]
     write_poses(results, {e["name"]: entry_pose(e) for e in entries if e["success"]})
-    rows = ["name,success,num_db,num_matches,num_inliers,time_s\n"] + [
-        f"{e['name']},{int(e['success'])},{e['num_db']},{e['num_matches']},{e['num_inliers']},{e['time_s']:.4f}\n"
-        for e in entries]
-    atomic_write_text(log_path(results), "".join(rows))
+    write_log(results, entries)
     n_ok = sum(e["success"] for e in entries)
     logger.info("localize: %d / %d queries localized (%d failed), median %d inliers -> %s", n_ok, len(entries),
                 len(entries) - n_ok, int(np.median([e["num_inliers"] for e in entries])), results)
     return results
+
+
+def write_log(results: Path, entries: list[dict]) -> None:
+    rows = ["name,success,num_db,num_matches,num_inliers,time_s\n"] + [
+        f"{e['name']},{int(e['success'])},{e['num_db']},{e['num_matches']},{e['num_inliers']},{e['time_s']:.4f}\n"
+        for e in entries]
+    atomic_write_text(log_path(results), "".join(rows))
+
+
+def write_all_failed(queries: list[tuple[str, pycolmap.Camera]], results: Path, reason: str) -> Path:
+    """Results of a split whose model could not be built: no pose, every query logged as failed."""
+    write_poses(results, {})
+    write_log(results, [{"name": q, "success": False, "num_db": 0, "num_matches": 0, "num_inliers": 0,
+                         "time_s": 0.0} for q, _ in queries])
+    logger.info("localize: 0 / %d queries localized (%s) -> %s", len(queries), reason, results)
+    return Path(results)
 
 
 def log_path(results: Path) -> Path:

@@ -77,7 +77,7 @@ def db_pairs(split: Split, conf: dict, out: Path) -> Path:
         source = split.pairs_db or c["file"]
         if source is None:
             raise config_mod.ConfigError("config key 'pairs.db.method' is 'file' but 'pairs.db.file' is not set")
-        return pairs.from_file(out / "pairs-db.txt", Path(source))
+        return pairs.from_file(out / "pairs-db.txt", Path(source), known=set(split.db_names))
     if method == "auto":
         method = "exhaustive" if len(split.db_names) <= EXHAUSTIVE_MAX_DB else "poses"
     if method == "exhaustive":
@@ -95,7 +95,8 @@ def loc_pairs(split: Split, conf: dict, out: Path) -> Path:
     if c["method"] == "file" or (c["method"] == "auto" and source is not None):
         if source is None:
             raise config_mod.ConfigError("config key 'pairs.loc.method' is 'file' but 'pairs.loc.file' is not set")
-        return pairs.from_file(out / f"pairs-loc-top{c['num_matched']}.txt", Path(source), qnames, c["num_matched"])
+        return pairs.from_file(out / f"pairs-loc-top{c['num_matched']}.txt", Path(source), qnames, c["num_matched"],
+                               known=set(split.db_names) | set(qnames))
     return pairs.exhaustive(out / "pairs-loc.txt", qnames, split.db_names)
 
 
@@ -115,14 +116,15 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
 
     names = split.db_names + [q for q, _ in split.queries]
     extract_conf = dict(conf["extract"])
-    backend = extract_conf.pop("backend")
-    if backend == "kornia":
-        from . import extract_kornia as extractor
+    if extract_conf.pop("backend") == "kornia":
+        from . import extract_kornia
+        timed("extract", extract_kornia.main, extract_conf, split.image_dir, features, names, overwrite,
+              skip_unreadable, conf["device"])
     else:
-        extractor = extract
-    timed("extract", extractor.main, extract_conf, split.image_dir, features, names, overwrite, skip_unreadable)
+        timed("extract", extract.main, extract_conf, split.image_dir, features, names, overwrite, skip_unreadable)
     skipped = features.with_name(features.stem + "_skipped.txt")
-    if skipped.exists():
+    bad: set[str] = set()
+    if skipped.exists() and skip_unreadable:
         bad = set(skipped.read_text().split())
         split.db_names = [n for n in split.db_names if n not in bad]
         split.queries = [(q, c) for q, c in split.queries if q not in bad]
@@ -130,9 +132,16 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
     intrinsics = split.intrinsics()
     matches_db = timed("match_db", match.main, conf["matcher"], pairs_db, features,
                        out / f"matches-db-{tag}.h5", overwrite, intrinsics, conf["device"])
-    sfm = timed("triangulate", triangulate.main, out / f"sfm-{tag}", split.reference_model, split.image_dir,
-                pairs_db, features, matches_db, conf["triangulation"], overwrite)
     pairs_q = timed("pairs_loc", loc_pairs, split, conf, out)
+    try:
+        sfm = timed("triangulate", triangulate.main, out / f"sfm-{tag}", split.reference_model, split.image_dir,
+                    pairs_db, features, matches_db, conf["triangulation"], overwrite, bad)
+    except triangulate.TriangulationError as err:
+        logger.warning("WARNING: %s — every query of %s counts as failed", err, split.name)
+        results = localization.write_all_failed(split.queries, out / "results.txt", str(err))
+        return {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
+                "pairs_loc": str(pairs_q), "matches_loc": None, "sfm": None, "results": str(results),
+                "log": str(localization.log_path(results)), "warning": str(err)}
     matches_loc = timed("match_loc", match.main, conf["matcher"], pairs_q, features,
                         out / f"matches-loc-{tag}.h5", overwrite, intrinsics, conf["device"])
     results = timed("localize", localization.main, sfm, split.queries, pairs_q, features, matches_loc,
@@ -160,7 +169,8 @@ def run(args: argparse.Namespace) -> dict:
     out = Path(args.outputs or Path("outputs") / dataset / conf["matcher"]["name"])
     out.mkdir(parents=True, exist_ok=True)
     options = {"seed": args.seed, "folds": args.folds, "images": args.images, "reference": args.reference,
-               "queries": args.queries, "gt": args.gt, "pairs_db": args.pairs_db, "pairs_loc": args.pairs_loc}
+               "queries": args.queries, "gt": args.gt, "pairs_db": args.pairs_db,
+               "pairs_loc": args.pairs_loc or conf["pairs"]["loc"]["file"]}
     start = time.perf_counter()
     splits = datasets.prepare(dataset, out / "derived", args.data_dir, **options)
     timings = {"prepare_dataset": round(time.perf_counter() - start, 3)}

@@ -77,12 +77,21 @@ def from_covisibility(output: Path, model: Path, num_matched: int) -> Path:
     return write_pairs(output, pairs)
 
 
-def from_file(output: Path, source: Path, names: Sequence[str] | None = None, num_matched: int | None = None) -> Path:
-    """Copy an existing pairs / retrieval file (e.g. hloc's Aachen NetVLAD lists), optionally top-k per query."""
+def from_file(output: Path, source: Path, names: Sequence[str] | None = None, num_matched: int | None = None,
+              known: set[str] | None = None) -> Path:
+    """Copy an existing pairs / retrieval file (e.g. hloc's Aachen NetVLAD lists), optionally top-k per query.
+
+    ``names`` keeps only pairs whose first image is listed and requires each of them to have pairs;
+    ``known`` are the images of the dataset: a pair naming another image is refused, naming the file.
+    """
     pairs = read_pairs(source)
     if names is not None:
         keep = set(names)
         pairs = [p for p in pairs if p[0] in keep]
+    if known is not None:
+        absent = sorted({n for p in pairs for n in p if n not in known})
+        if absent:
+            raise ValueError(f"{source}: {len(absent)} image(s) not in the dataset, e.g. '{absent[0]}'")
     if num_matched:
         count: dict[str, int] = {}
         kept = []
@@ -91,5 +100,12 @@ def from_file(output: Path, source: Path, names: Sequence[str] | None = None, nu
             if count[a] <= num_matched:
                 kept.append((a, b))
         pairs = kept
+    if not pairs:
+        raise ValueError(f"{source}: no pairs" + (" for these images" if names is not None else " (empty file?)"))
+    if names is not None:
+        covered = {a for a, _ in pairs}
+        missing = [n for n in names if n not in covered]
+        if missing:
+            raise ValueError(f"{source}: {len(missing)} query(ies) have no pairs, e.g. '{missing[0]}'")
     logger.info("pairs: %d pairs read from %s -> %s", len(pairs), source, output)
     return write_pairs(output, pairs)

@@ -59,13 +59,14 @@ def epipolar_errors(reference: pycolmap.Reconstruction, id0: int, id1: int, kp0:
 
 
 def import_and_verify(reference: pycolmap.Reconstruction, database: Path, image_ids: dict[str, int],
-                      pairs: list[tuple[str, str]], features: Path, matches: Path, conf: dict) -> dict:
+                      pairs: list[tuple[str, str]], features: Path, matches: Path, conf: dict,
+                      skip_images: set[str] = frozenset()) -> dict:
     """Write keypoints, matches and pose-verified CALIBRATED two-view geometries; returns statistics."""
     stats = {"pairs": 0, "verified": 0, "matches": 0, "inliers": 0}
     keypoints = {}
     with pycolmap.Database.open(str(database)) as db:
         for name, image_id in tqdm(image_ids.items(), desc="import keypoints", unit="img"):
-            kp = get_keypoints(features, name) + 0.5
+            kp = np.zeros((0, 2)) if name in skip_images else get_keypoints(features, name) + 0.5
             keypoints[image_id] = kp
             db.write_keypoints(image_id, kp.astype(np.float32))
         for name0, name1 in tqdm(pairs, desc="verify pairs", unit="pair"):
@@ -95,8 +96,12 @@ def import_and_verify(reference: pycolmap.Reconstruction, database: Path, image_
 
 
 def main(sfm_dir: Path, reference_model: Path, image_dir: Path, pairs_path: Path, features: Path,
-         matches: Path, conf: dict | None = None, overwrite: bool = False) -> Path:
-    """Triangulate ``reference_model`` (poses kept fixed) into ``sfm_dir``; skipped if already complete."""
+         matches: Path, conf: dict | None = None, overwrite: bool = False,
+         skip_images: set[str] = frozenset()) -> Path:
+    """Triangulate ``reference_model`` (poses kept fixed) into ``sfm_dir``; skipped if already complete.
+
+    ``skip_images``: reference images left out on purpose (unreadable), imported without keypoints.
+    """
     conf = {**DEFAULT_CONF, **(conf or {})}
     sfm_dir = Path(sfm_dir)
     if (sfm_dir / "points3D.bin").exists() and not overwrite:
@@ -111,10 +116,11 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path, pairs_path: Path
     work.mkdir(parents=True)
     database = work / "database.db"
     image_ids = create_database(reference, database)
-    pairs = [p for p in unique_pairs(read_pairs(pairs_path)) if p[0] in image_ids and p[1] in image_ids]
+    pairs = [p for p in unique_pairs(read_pairs(pairs_path))
+             if p[0] in image_ids and p[1] in image_ids and not set(p) & set(skip_images)]
     if not pairs:
         raise TriangulationError(f"{pairs_path}: no pair of reference images to triangulate from")
-    stats = import_and_verify(reference, database, image_ids, pairs, features, matches, conf)
+    stats = import_and_verify(reference, database, image_ids, pairs, features, matches, conf, skip_images)
     if stats["verified"] == 0:
         raise TriangulationError(f"{matches}: no pair has {conf['min_inliers']} matches consistent with the "
                                  f"known poses (max {conf['max_epipolar_error']} px)")

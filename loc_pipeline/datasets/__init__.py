@@ -17,8 +17,16 @@ def prepare(name: str, work_dir: Path, data_dir: Path | None = None, **options) 
         raise DatasetError(f"unknown dataset '{name}'; available: {', '.join(NAMES)}")
     data_dir = Path(data_dir or DEFAULT_DATA_DIRS.get(name, "."))
     if name == "synthetic":
+        import json
+
         from . import synthetic, layout
-        root = synthetic.generate(data_dir, seed=options.get("seed", 0))
+        marker = data_dir / "scene.json"
+        existing = json.loads(marker.read_text()) if marker.exists() else {}
+        if (existing.get("complete") and existing.get("version") == synthetic.SCENE_VERSION
+                and existing.get("seed") == options.get("seed", 0)):
+            root = data_dir
+        else:
+            root = synthetic.generate(data_dir, seed=options.get("seed", 0))
         return [layout.read_split(root, root / "3D-models" / "reference", "synthetic",
                                   gt_file=root / "gt" / "query_poses.txt")]
     if name == "strecha":

@@ -62,6 +62,9 @@ def rotmat_to_qvec(R) -> np.ndarray:
     return -q if q[0] < 0 else q
 
 
+DB_CLUSTER = 3
+
+
 def _grid_rays(R, t, K, width, height, nx, ny):
     u = (np.arange(nx) + 0.5) * width / nx
     v = (np.arange(ny) + 0.5) * height / ny
@@ -133,8 +136,30 @@ def covisibility(scene: Scene, cam_a, cams_b, width, height, nx=16, ny=12) -> np
     return out / keep.sum()
 
 
+def _neighbour_view(scene: Scene, anchor, K, rng, width, height, offset, yaw, min_covisibility=0.4):
+    """A view 1–3 m from ``anchor``, turned a little, that still sees at least 40% of what the anchor sees."""
+    Ra, ta, _ = anchor
+    Ca = -Ra.T @ ta
+    yaw_a = np.rad2deg(np.arctan2(Ra[2, 1], Ra[2, 0]))
+    for _ in range(500):
+        ang = rng.uniform(0, 2 * np.pi)
+        r = rng.uniform(*offset)
+        C = np.array([Ca[0] + r * np.cos(ang), Ca[1] + r * np.sin(ang), rng.uniform(1.5, 1.8)])
+        if not scene.free_space(C[None, :2], 1.2)[0]:
+            continue
+        R, t = look_at(C, yaw_a + rng.choice([-1, 1]) * rng.uniform(*yaw), rng.uniform(-2, 6))
+        if not _view_ok(scene, [(R, t, K)], width, height)[0]:
+            continue
+        if covisibility(scene, (R, t, K), [anchor], width, height, 12, 9)[0] < min_covisibility:
+            continue
+        return R, t, K
+    return anchor
+
+
 def _sample_cameras(scene: Scene, seed, num_db, num_day, num_night, width, height):
-    """Database cameras spread over the town by farthest-point sampling; queries perturbed from db views."""
+    """Database cameras in small clusters (an anchor spread by farthest-point sampling plus neighbours 1–3 m
+    away), so that every facade is seen by several db images and can be triangulated, as in Aachen's
+    database; queries perturbed from db views."""
     rng = np.random.default_rng([int(seed), 1])
     f_db = round(0.75 * width, 3)
     K_db = np.array([[f_db, 0, width / 2], [0, f_db, height / 2], [0, 0, 1.0]])
@@ -150,13 +175,21 @@ def _sample_cameras(scene: Scene, seed, num_db, num_day, num_night, width, heigh
         ok = _view_ok(scene, batch, width, height)
         cands += [c for c, k in zip(batch, ok) if k]
     feats = np.array([np.concatenate([-R.T @ t, 6.0 * R[2]]) for R, t, _ in cands])
+    num_anchors = max(1, -(-num_db // DB_CLUSTER))
     chosen = [int(rng.integers(len(cands)))]
     dmin = np.linalg.norm(feats - feats[chosen[0]], axis=1)
-    while len(chosen) < num_db:
+    while len(chosen) < num_anchors:
         k = int(np.argmax(dmin))
         chosen.append(k)
         dmin = np.minimum(dmin, np.linalg.norm(feats - feats[k], axis=1))
-    db = [cands[k] for k in chosen]
+    anchors = [cands[k] for k in chosen]
+    db = []
+    for i in range(num_db):
+        anchor = anchors[i % num_anchors]
+        if i < num_anchors:
+            db.append(anchor)
+            continue
+        db.append(_neighbour_view(scene, anchor, K_db, rng, width, height, offset=(1.0, 3.0), yaw=(5, 20)))
 
     def queries(n, stream):
         qrng = np.random.default_rng([int(seed), stream])

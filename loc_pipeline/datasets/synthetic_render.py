@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-SCENE_VERSION = "synthetic-town-1"
+SCENE_VERSION = "synthetic-town-2"
 
 TOWN_HALF = 30.0
 INNER_HALF = 33.0
