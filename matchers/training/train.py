@@ -2,8 +2,8 @@
 
 Checkpoints use the official dict (``epoch``, ``state_dict``, ``best_acc``, ``optimizer``) plus the schedule,
 the RNG states and the iteration, so that N + M resumed iterations give the same weights as N + M in one go.
-``model_best.pth`` is selected on validation mAP20 without RANSAC (the released criterion); ``log.csv`` holds
-the training loss, learning rate and validation metrics.
+``model_best.pth`` is selected on validation mAP20 without RANSAC (the released criterion; ties, e.g. all 0 early
+on, are broken by the F-score); ``log.csv`` holds the training loss, learning rate and validation metrics.
 """
 from __future__ import annotations
 
@@ -174,7 +174,7 @@ def train(a) -> dict:
                      scale=not a.no_scale_schedule)
     scaler = torch.amp.GradScaler("cuda") if a.amp else None
     loss_fn = LOSSES[a.model]
-    start, best = 0, -1.0
+    start, best, best_f = 0, -1.0, -1.0
     if a.resume:
         ck = torch.load(a.resume, map_location=device, weights_only=False)
         net.load_state_dict(ck["state_dict"])
@@ -187,6 +187,7 @@ def train(a) -> dict:
         if scaler is not None and ck.get("scaler"):
             scaler.load_state_dict(ck["scaler"])
         start, best = int(ck["iteration"]), float(ck["best_acc"])
+        best_f = float(ck.get("best_fscore", -1.0))
 
     args_rec = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v] if isinstance(v, list) else v)
                 for k, v in vars(a).items()}
@@ -204,10 +205,13 @@ def train(a) -> dict:
     bar = tqdm(total=a.iters, initial=start, disable=a.no_progress, desc=a.model, dynamic_ncols=True)
 
     def ckpt_extra():
-        return {"scaler": scaler.state_dict()} if scaler is not None else None
+        extra = {"best_fscore": best_f}
+        if scaler is not None:
+            extra["scaler"] = scaler.state_dict()
+        return extra
 
     def run_val(it_done: int) -> None:
-        nonlocal best
+        nonlocal best, best_f
         if not val_pairs:
             return
         m = validate(net, a.model, val_pairs, a.val_num_corr)
@@ -216,8 +220,8 @@ def train(a) -> dict:
                "val_recall": m["recall"], "val_fscore": m["fscore"]}
         log.writerow(row)
         logf.flush()
-        if m["mAP20_noransac"] > best:
-            best = m["mAP20_noransac"]
+        if (m["mAP20_noransac"], m["fscore"]) > (best, best_f):
+            best, best_f = m["mAP20_noransac"], m["fscore"]
             save_checkpoint(a.out / "model_best.pth", net, opt, sched, it_done, best, rng, args_rec, ckpt_extra())
         bar.write(f"[{it_done}] val mAP5 {100 * m['mAP5_noransac']:.2f} mAP20 {100 * m['mAP20_noransac']:.2f} "
                   f"P {100 * m['precision']:.1f} R {100 * m['recall']:.1f} (best {100 * best:.2f})")
