@@ -1,0 +1,140 @@
+"""Crash safety of the whole CLI (SIGKILL at several points, then resume) and matcher robustness."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import matchers
+from loc_pipeline.datasets import synthetic
+
+ARGS = ["--set", "extract.max_keypoints=512"]
+
+
+def h5_contents(path: Path) -> dict:
+    out = {}
+    with h5py.File(path) as f:
+        f.visititems(lambda k, o: out.__setitem__(k, o[()]) if isinstance(o, h5py.Dataset) else None)
+    return out
+
+
+def run_cli(scene: Path, out: Path, kill_when=None, timeout=600) -> int | None:
+    cmd = [sys.executable, "-m", "loc_pipeline.localize", "--data-dir", str(scene), "--outputs", str(out), *ARGS]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + timeout
+    while proc.poll() is None and time.time() < deadline:
+        if kill_when is not None and kill_when(out):
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            return None
+        time.sleep(0.02)
+    return proc.wait(timeout=5)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene") / "synthetic"
+    synthetic.generate(root, seed=0, num_db=9, num_day=2, num_night=2, width=640, height=480)
+    return root
+
+
+def any_part(pattern):
+    return lambda out: any(out.glob(pattern))
+
+
+KILL_POINTS = {
+    "extracting": any_part("feats-*.h5.parts/part-*.h5"),
+    "matching": any_part("matches-db-*.h5.parts/part-*.h5"),
+    "triangulating": any_part("sfm-*.partial/database.db"),
+    "localizing": lambda out: (out / "results.txt.journal").exists() and (out / "results.txt.journal").stat().st_size > 0,
+}
+
+
+def test_sigkill_at_several_points_then_resume_matches_clean_run(scene, tmp_path):
+    clean = tmp_path / "clean"
+    assert run_cli(scene, clean) == 0
+    resumed = tmp_path / "resumed"
+    killed_at = []
+    for name, when in KILL_POINTS.items():
+        if run_cli(scene, resumed, kill_when=when) is None:
+            killed_at.append(name)
+    assert len(killed_at) >= 2, f"the run finished before most kill points: {killed_at}"
+    assert run_cli(scene, resumed) == 0
+    for path in sorted(clean.glob("*.h5")):
+        a, b = h5_contents(path), h5_contents(resumed / path.name)
+        assert a.keys() == b.keys(), path.name
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"{path.name}:{key}")
+    assert not list(resumed.glob("*.parts")) and not list(resumed.glob("*.partial"))
+    ra = [line.split() for line in (clean / "results.txt").read_text().splitlines()]
+    rb = [line.split() for line in (resumed / "results.txt").read_text().splitlines()]
+    assert [r[0] for r in ra] == [r[0] for r in rb]
+    np.testing.assert_allclose(np.array([r[1:] for r in ra], float), np.array([r[1:] for r in rb], float),
+                               atol=1e-6)
+
+
+PRUNERS = {name: None for name in ("lecot", "oanet", "cne", "nearest_neighbor")}
+
+
+def model(name):
+    if PRUNERS[name] is None:
+        torch.manual_seed(0)
+        conf = {} if name == "nearest_neighbor" else {"weights": "random", "small_input": "nn"}
+        PRUNERS[name] = matchers.get(name)(conf).eval()
+    return PRUNERS[name]
+
+
+@st.composite
+def pair_inputs(draw):
+    n0 = draw(st.sampled_from([0, 1, 7, 8, 9, 31, 32, 33]) | st.integers(0, 96))
+    n1 = draw(st.sampled_from([0, 1, 7, 8]) | st.integers(0, 96))
+    dim = draw(st.integers(2, 64))
+    geometry = draw(st.sampled_from(["random", "line", "identical"]))
+    g = torch.Generator().manual_seed(draw(st.integers(0, 2 ** 16)))
+
+    def kpts(n):
+        if geometry == "line":
+            t = torch.rand(n, 1, generator=g)
+            return torch.cat([t * 600, t * 300 + 10], 1)[None]
+        if geometry == "identical":
+            return torch.full((1, n, 2), 123.0)
+        return (torch.rand(1, n, 2, generator=g) * 600)
+
+    def desc(n):
+        return torch.nn.functional.normalize(torch.randn(1, dim, n, generator=g), dim=1)
+
+    return {"keypoints0": kpts(n0), "keypoints1": kpts(n1), "descriptors0": desc(n0), "descriptors1": desc(n1),
+            "image_size0": torch.tensor([[640.0, 480.0]]), "image_size1": torch.tensor([[640.0, 480.0]])}
+
+
+@pytest.mark.parametrize("name", list(PRUNERS))
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=pair_inputs())
+def test_any_input_gives_well_formed_matches(name, data):
+    out = model(name)(data)
+    n0, n1 = data["keypoints0"].shape[1], data["keypoints1"].shape[1]
+    m = out["matches0"]
+    assert m.shape == (1, n0) and not m.dtype.is_floating_point
+    assert ((m == -1) | ((m >= 0) & (m < n1))).all()
+    s = out["matching_scores0"]
+    assert s.shape == (1, n0) and torch.isfinite(s).all()
+
+
+@pytest.mark.parametrize("name", list(PRUNERS))
+def test_same_inputs_same_matches(name):
+    g = torch.Generator().manual_seed(7)
+    d0 = torch.nn.functional.normalize(torch.randn(1, 128, 200, generator=g), dim=1)
+    d1 = torch.nn.functional.normalize(torch.randn(1, 128, 180, generator=g), dim=1)
+    data = {"keypoints0": torch.rand(1, 200, 2, generator=g) * 600, "keypoints1": torch.rand(1, 180, 2, generator=g) * 600,
+            "descriptors0": d0, "descriptors1": d1, "image_size0": torch.tensor([[640.0, 480.0]]),
+            "image_size1": torch.tensor([[640.0, 480.0]])}
+    a, b = model(name)(data), model(name)(data)
+    assert torch.equal(a["matches0"], b["matches0"]) and torch.equal(a["matching_scores0"], b["matching_scores0"])
