@@ -1,5 +1,6 @@
 """hloc-style visual localization with learned correspondence pruning."""
 import logging
+import zlib  # noqa: F401  (before pycolmap: its bundled zlib otherwise aborts the first compression)
 
 import pycolmap
 

@@ -23,6 +23,7 @@ DEFAULTS: dict[str, Any] = {
         "loc": {"method": "auto", "num_matched": 50, "file": None},
     },
     "matcher": {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True},
+    "match": {"batch_size": 8},
     "triangulation": dict(triangulate.DEFAULT_CONF),
     "localization": dict(localization.DEFAULT_CONF),
     "evaluation": {"thresholds": None},
@@ -40,7 +41,7 @@ CHOICES = {
 POSITIVE = {"extract.max_keypoints", "extract.resize_max", "extract.contrast_threshold", "extract.edge_threshold",
             "extract.n_octave_layers", "pairs.db.num_matched", "pairs.loc.num_matched",
             "triangulation.max_epipolar_error", "triangulation.min_inliers", "localization.ransac_max_error",
-            "localization.max_num_trials"}
+            "localization.max_num_trials", "match.batch_size"}
 
 
 def parse_value(text: str) -> Any:

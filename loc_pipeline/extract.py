@@ -30,6 +30,14 @@ DEFAULT_CONF = {
     "descriptor_dtype": "float32",
 }
 
+OPENCV_SIFT_OFFSET = 0.25
+"""OpenCV SIFT reports keypoints 0.25 px right of and below the pixel-centre convention: it halves the
+coordinates of its 2× upsampled first octave without the half-pixel shift of the upsampling (a Gaussian blob
+centred at (50, 40) comes back at (50.24, 40.24) at every octave). Subtracted here."""
+
+FEATURES_FORMAT = 2
+"""Bumped when extraction changes its output for the same config, so older files are refused, not mixed."""
+
 IMAGE_GLOBS = ("*.jpg", "*.jpeg", "*.png", "*.JPG", "*.JPEG", "*.PNG")
 
 
@@ -66,7 +74,7 @@ def sift_features(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
         return {"keypoints": np.zeros((0, 2), np.float32), "descriptors": np.zeros((128, 0), np.float32),
                 "scores": np.zeros(0, np.float32), "scales": np.zeros(0, np.float32),
                 "oris": np.zeros(0, np.float32)}
-    xy = np.array([k.pt for k in kpts], np.float64)
+    xy = np.array([k.pt for k in kpts], np.float64) - OPENCV_SIFT_OFFSET
     response = np.array([k.response for k in kpts], np.float32)
     size = np.array([k.size for k in kpts], np.float32)
     angle = np.array([k.angle for k in kpts], np.float32)
@@ -109,7 +117,7 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
     names = list(image_list) if image_list is not None else list_images(image_dir)
     if not names:
         raise ImageError(f"{image_dir}: no images found")
-    writer = H5Writer(feature_path, {"extract": conf}, "features", overwrite=overwrite)
+    writer = H5Writer(feature_path, {"extract": conf, "format": FEATURES_FORMAT}, "features", overwrite=overwrite)
     todo = [n for n in dict.fromkeys(names) if n not in writer.done]
     skipped: list[str] = []
     empty = 0

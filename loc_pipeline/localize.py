@@ -17,7 +17,7 @@ import numpy as np
 
 from . import __version__, config as config_mod, datasets, evaluate, extract, localization, match, pairs, triangulate
 from .datasets.base import Split
-from .io import atomic_write_json, atomic_write_text, config_hash, read_poses
+from .io import atomic_write_json, atomic_write_text, config_hash, read_poses, write_query_list
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -131,8 +131,10 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
     pairs_db = timed("pairs_db", db_pairs, split, conf, out)
     intrinsics = split.intrinsics()
     matches_db = timed("match_db", match.main, conf["matcher"], pairs_db, features,
-                       out / f"matches-db-{tag}.h5", overwrite, intrinsics, conf["device"])
+                       out / f"matches-db-{tag}.h5", overwrite, intrinsics, conf["device"], conf["match"]["batch_size"])
     pairs_q = timed("pairs_loc", loc_pairs, split, conf, out)
+    inputs = {"image_dir": str(split.image_dir),
+              "queries": str(write_query_list(out / "queries_with_intrinsics.txt", split.queries))}
     try:
         sfm = timed("triangulate", triangulate.main, out / f"sfm-{tag}", split.reference_model, split.image_dir,
                     pairs_db, features, matches_db, conf["triangulation"], overwrite, bad)
@@ -141,14 +143,15 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
         results = localization.write_all_failed(split.queries, out / "results.txt", str(err))
         return {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
                 "pairs_loc": str(pairs_q), "matches_loc": None, "sfm": None, "results": str(results),
-                "log": str(localization.log_path(results)), "warning": str(err)}
+                "log": str(localization.log_path(results)), "warning": str(err), **inputs}
     matches_loc = timed("match_loc", match.main, conf["matcher"], pairs_q, features,
-                        out / f"matches-loc-{tag}.h5", overwrite, intrinsics, conf["device"])
+                        out / f"matches-loc-{tag}.h5", overwrite, intrinsics, conf["device"],
+                        conf["match"]["batch_size"])
     results = timed("localize", localization.main, sfm, split.queries, pairs_q, features, matches_loc,
                     out / "results.txt", conf["localization"], overwrite)
     entry = {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
              "pairs_loc": str(pairs_q), "matches_loc": str(matches_loc), "sfm": str(sfm), "results": str(results),
-             "log": str(localization.log_path(results))}
+             "log": str(localization.log_path(results)), **inputs}
     return entry
 
 
