@@ -174,7 +174,7 @@ def parse_retrieval(path: Path) -> dict[str, list[str]]:
     return retrieval
 
 
-def read_query_list(path: Path) -> list[tuple[str, pycolmap.Camera]]:
+def read_query_list(path: Path, allow_empty: bool = False) -> list[tuple[str, pycolmap.Camera]]:
     """Query list with intrinsics: ``name MODEL WIDTH HEIGHT params...`` per line (Aachen, hloc)."""
     path = Path(path)
     if not path.exists():
@@ -194,6 +194,8 @@ def read_query_list(path: Path) -> list[tuple[str, pycolmap.Camera]]:
         except (ValueError, TypeError, RuntimeError) as err:
             raise FormatError(f"{path}:{i}: invalid camera {model} {width} {height} {params}: {err}") from err
         queries.append((name, camera))
+    if not queries and not allow_empty:
+        raise FormatError(f"{path}: the query list is empty")
     return queries
 
 

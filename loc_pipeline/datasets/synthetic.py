@@ -63,6 +63,8 @@ def rotmat_to_qvec(R) -> np.ndarray:
 
 
 DB_CLUSTER = 3
+QUERY_OFFSET_M = (2.0, 8.0)
+QUERY_YAW_DEG = (10, 40)
 
 
 def _grid_rays(R, t, K, width, height, nx, ny):
@@ -136,8 +138,10 @@ def covisibility(scene: Scene, cam_a, cams_b, width, height, nx=16, ny=12) -> np
     return out / keep.sum()
 
 
-def _neighbour_view(scene: Scene, anchor, K, rng, width, height, offset, yaw, min_covisibility=0.4):
-    """A view 1–3 m from ``anchor``, turned a little, that still sees at least 40% of what the anchor sees."""
+def _neighbour_view(scene: Scene, anchor, K, rng, width, height, offset, yaw, min_covisibility=0.4,
+                    pitch=(-2, 6), roll=0.0):
+    """A view ``offset`` metres from ``anchor``, turned by ``yaw`` degrees either way, that still sees at
+    least ``min_covisibility`` of what the anchor sees; the anchor itself if none is found."""
     Ra, ta, _ = anchor
     Ca = -Ra.T @ ta
     yaw_a = np.rad2deg(np.arctan2(Ra[2, 1], Ra[2, 0]))
@@ -147,7 +151,8 @@ def _neighbour_view(scene: Scene, anchor, K, rng, width, height, offset, yaw, mi
         C = np.array([Ca[0] + r * np.cos(ang), Ca[1] + r * np.sin(ang), rng.uniform(1.5, 1.8)])
         if not scene.free_space(C[None, :2], 1.2)[0]:
             continue
-        R, t = look_at(C, yaw_a + rng.choice([-1, 1]) * rng.uniform(*yaw), rng.uniform(-2, 6))
+        R, t = look_at(C, yaw_a + rng.choice([-1, 1]) * rng.uniform(*yaw), rng.uniform(*pitch),
+                       rng.uniform(-roll, roll) if roll else 0.0)
         if not _view_ok(scene, [(R, t, K)], width, height)[0]:
             continue
         if covisibility(scene, (R, t, K), [anchor], width, height, 12, 9)[0] < min_covisibility:
@@ -197,26 +202,15 @@ def _sample_cameras(scene: Scene, seed, num_db, num_day, num_night, width, heigh
         out = []
         for i in range(n):
             a = int(anchors[i % len(db)])
-            Ra, ta, _ = db[a]
-            Ca = -Ra.T @ ta
-            yaw_a = np.rad2deg(np.arctan2(Ra[2, 1], Ra[2, 0]))
             for _ in range(500):
-                ang = qrng.uniform(0, 2 * np.pi)
-                r = qrng.uniform(0.5, 3.0)
-                C = np.array([Ca[0] + r * np.cos(ang), Ca[1] + r * np.sin(ang), qrng.uniform(1.45, 1.85)])
-                if not scene.free_space(C[None, :2], 1.2)[0]:
-                    continue
-                yaw = yaw_a + qrng.choice([-1, 1]) * qrng.uniform(3, 20)
-                R, t = look_at(C, yaw, qrng.uniform(-4, 8), qrng.uniform(-3, 3))
                 f = round(qrng.uniform(0.65, 0.875) * width, 3)
                 K = np.array([[f, 0, round(width / 2 + qrng.uniform(-4, 4), 3)],
                               [0, f, round(height / 2 + qrng.uniform(-4, 4), 3)], [0, 0, 1.0]])
-                if not _view_ok(scene, [(R, t, K)], width, height)[0]:
-                    continue
-                if covisibility(scene, (R, t, K), [db[a]], width, height, 12, 9)[0] < 0.4:
-                    continue
-                out.append(((R, t, K), a))
-                break
+                view = _neighbour_view(scene, db[a], K, qrng, width, height, offset=QUERY_OFFSET_M,
+                                       yaw=QUERY_YAW_DEG, min_covisibility=0.2, pitch=(-4, 8), roll=3.0)
+                if view is not db[a]:
+                    out.append((view, a))
+                    break
             else:
                 raise RuntimeError(f"could not place query {i} near db {a}")
         return out
