@@ -17,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .h5store import H5Writer
+from .progress import RateEstimate
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -58,10 +59,23 @@ def read_gray(path: Path) -> np.ndarray:
         raise ImageError(f"{path}: image not found")
     if path.stat().st_size == 0:
         raise ImageError(f"{path}: empty file (0 bytes)")
+    if is_truncated(path):
+        raise ImageError(f"{path}: truncated image file (no end-of-image marker)")
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None or image.size == 0:
         raise ImageError(f"{path}: not a readable image (corrupt or truncated?)")
     return image
+
+
+def is_truncated(path: Path) -> bool:
+    """JPEG without its end marker or PNG without IEND: OpenCV would decode the rest as grey, silently."""
+    suffix = path.suffix.lower()
+    if suffix not in (".jpg", ".jpeg", ".png"):
+        return False
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 1024))
+        tail = f.read()
+    return (b"\xff\xd9" not in tail) if suffix in (".jpg", ".jpeg") else (b"IEND" not in tail)
 
 
 def sift_features(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
@@ -121,8 +135,10 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
     todo = [n for n in dict.fromkeys(names) if n not in writer.done]
     skipped: list[str] = []
     empty = 0
+    estimate = RateEstimate("extract", len(todo), "img")
     try:
         for name in tqdm(todo, desc="extract", unit="img", disable=not todo):
+            estimate.tick()
             try:
                 feats = extract_image(image_dir / name, conf)
             except ImageError as err:

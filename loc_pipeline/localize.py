@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from . import __version__, config as config_mod, datasets, evaluate, extract, localization, match, pairs, triangulate
@@ -152,7 +153,15 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
     entry = {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
              "pairs_loc": str(pairs_q), "matches_loc": str(matches_loc), "sfm": str(sfm), "results": str(results),
              "log": str(localization.log_path(results)), **inputs}
+    entry["config_hashes"] = {key: h5_config_hash(Path(entry[key]))
+                              for key in ("features", "matches_db", "matches_loc")}
     return entry
+
+
+def h5_config_hash(path: Path) -> str:
+    """The provenance hash an h5 output carries (its 'config_hash' attribute)."""
+    with h5py.File(path, "r") as f:
+        return str(f.attrs.get("config_hash", ""))
 
 
 def versions() -> dict:
@@ -207,6 +216,7 @@ def run(args: argparse.Namespace) -> dict:
             if len(splits) > 1:
                 tables.append(evaluate.format_table(ev["summary"], thr, split.name))
     manifest = {"dataset": dataset, "config": conf, "versions": versions(), "timings_s": timings,
+                "config_hash": config_hash(conf),
                 "command": " ".join(sys.argv)}
     if len(splits) == 1:
         manifest.update(next(iter(entries.values())))

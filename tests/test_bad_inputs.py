@@ -48,6 +48,11 @@ def test_zero_byte_and_truncated_images_are_named(tmp_path):
         extract.main({}, tmp_path, tmp_path / "f.h5", ["zero.jpg"])
     with pytest.raises(extract.ImageError, match="cut.jpg"):
         extract.main({}, tmp_path, tmp_path / "f.h5", ["cut.jpg"])
+    import cv2
+    ok, data = cv2.imencode(".jpg", (np.random.default_rng(0).random((200, 200)) * 255).astype(np.uint8))
+    (tmp_path / "half.jpg").write_bytes(data.tobytes()[: len(data) * 2 // 3])
+    with pytest.raises(extract.ImageError, match="half.jpg: truncated"):
+        extract.main({}, tmp_path, tmp_path / "g.h5", ["half.jpg"])
 
 
 def test_skip_unreadable_counts_and_keeps_going(tmp_path):

@@ -63,8 +63,8 @@ def rotmat_to_qvec(R) -> np.ndarray:
 
 
 DB_CLUSTER = 3
-QUERY_OFFSET_M = (2.0, 8.0)
-QUERY_YAW_DEG = (10, 40)
+QUERY_OFFSET_M = (3.0, 12.0)
+QUERY_YAW_DEG = (15, 50)
 
 
 def _grid_rays(R, t, K, width, height, nx, ny):
@@ -207,7 +207,7 @@ def _sample_cameras(scene: Scene, seed, num_db, num_day, num_night, width, heigh
                 K = np.array([[f, 0, round(width / 2 + qrng.uniform(-4, 4), 3)],
                               [0, f, round(height / 2 + qrng.uniform(-4, 4), 3)], [0, 0, 1.0]])
                 view = _neighbour_view(scene, db[a], K, qrng, width, height, offset=QUERY_OFFSET_M,
-                                       yaw=QUERY_YAW_DEG, min_covisibility=0.2, pitch=(-4, 8), roll=3.0)
+                                       yaw=QUERY_YAW_DEG, min_covisibility=0.15, pitch=(-4, 8), roll=3.0)
                 if view is not db[a]:
                     out.append((view, a))
                     break

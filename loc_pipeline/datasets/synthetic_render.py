@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-SCENE_VERSION = "synthetic-town-4"
+SCENE_VERSION = "synthetic-town-5"
 
 TOWN_HALF = 30.0
 INNER_HALF = 33.0
@@ -33,11 +33,11 @@ DAY_HORIZON = np.array([0.80, 0.86, 0.94], np.float32)
 DAY_ZENITH = np.array([0.33, 0.52, 0.86], np.float32)
 NIGHT_HORIZON = np.array([0.045, 0.05, 0.08], np.float32)
 NIGHT_ZENITH = np.array([0.005, 0.008, 0.02], np.float32)
-NIGHT_AMBIENT = np.array([0.03, 0.04, 0.065], np.float32)
+NIGHT_AMBIENT = np.array([0.012, 0.016, 0.026], np.float32)
 LAMP_COLOR = np.array([1.0, 0.72, 0.42], np.float32)
 WINDOW_COLOR = np.array([1.0, 0.82, 0.55], np.float32)
 NIGHT_SHOT = 0.006
-NIGHT_READ = 8.0 / 255
+NIGHT_READ = 10.0 / 255
 NIGHT_BLUR = 1.1
 
 
@@ -965,7 +965,7 @@ def _night_post(scene, img, R, t, K, rng):
         r2 = (gy[:, None] + gx[None, :]) / (sig * sig)
         glow = 4.0 * np.exp(-2.0 * r2) + 0.25 * np.exp(-0.125 * r2)
         img[y0:y1, x0:x1] += glow[..., None] * LAMP_COLOR
-    exposure = rng.uniform(0.2, 0.55)
+    exposure = rng.uniform(0.12, 0.45)
     cast = np.array([[1.08, 0.97, 0.82], [0.86, 0.96, 1.18]][int(rng.integers(0, 2))], np.float32)
     cast = cast * rng.uniform(0.95, 1.05, 3).astype(np.float32)
     lin = np.clip(img * np.float32(exposure) * cast, 0, 4)

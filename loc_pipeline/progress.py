@@ -1,0 +1,37 @@
+"""A stage's time estimate, printed once from the rate measured on its first items (Aachen runs take hours)."""
+from __future__ import annotations
+
+import logging
+import time
+
+logger = logging.getLogger("loc_pipeline")
+
+
+class RateEstimate:
+    """Call ``tick(n)`` after each batch of ``n`` items; logs one estimate after ``warmup`` items or seconds."""
+
+    def __init__(self, stage: str, total: int, unit: str, warmup_items: int = 16, warmup_seconds: float = 5.0):
+        self.stage, self.total, self.unit = stage, total, unit
+        self.warmup_items, self.warmup_seconds = warmup_items, warmup_seconds
+        self.start = time.perf_counter()
+        self.done = 0
+        self.reported = total <= warmup_items
+
+    def tick(self, n: int = 1) -> None:
+        self.done += n
+        if self.reported:
+            return
+        elapsed = time.perf_counter() - self.start
+        if self.done >= self.warmup_items or elapsed >= self.warmup_seconds:
+            self.reported = True
+            rate = self.done / max(elapsed, 1e-9)
+            logger.info("%s: %.1f %s/s on the first %d -> about %s for all %d", self.stage, rate, self.unit,
+                        self.done, format_duration(self.total / rate), self.total)
+
+
+def format_duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
