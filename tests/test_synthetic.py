@@ -103,8 +103,9 @@ def test_metric_scene(scene, small):
     info = json.loads((small / "scene.json").read_text())
     for name, (R, t) in gt.items():
         Ra, ta, _ = db[info["query_overlap"][name]["anchor"]]
-        offset = np.linalg.norm(R.T @ t - Ra.T @ ta)
-        assert 0.4 < offset < 3.5
+        offset = np.linalg.norm((R.T @ t - Ra.T @ ta)[:2])
+        lo, hi = synthetic.QUERY_OFFSET_M
+        assert lo - 1e-6 <= offset <= hi + 1e-6
 
 
 def test_reference_model_matches_rendered_poses(small, scene):
