@@ -47,8 +47,10 @@ def test_rerun_resumes_with_identical_results(nn_run, scene, capsys):
 
 
 def test_lecot_runs_end_to_end(scene, tmp_path):
+    from matchers.pruner import WEIGHTS_DIR
+    weights = "bundled" if (WEIGHTS_DIR / "lecot.pth").exists() else "random"
     code = localize.main(["--dataset", "synthetic", "--data-dir", str(scene), "--outputs", str(tmp_path),
-                          "--matcher", "lecot", "--set", "matcher.weights=random", *FAST])
+                          "--matcher", "lecot", "--set", f"matcher.weights={weights}", *FAST])
     assert code == 0
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["config"]["matcher"]["name"] == "lecot"
