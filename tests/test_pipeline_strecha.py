@@ -59,3 +59,30 @@ def test_query_without_matches_is_recorded_failed(tmp_path, strecha_run):
     results = localization.main(sfm, [(query, camera)], pairs_path, features, matches, tmp_path / "r.txt")
     assert read_poses(results) == {}
     assert localization.read_log(results)[query]["success"] == "0"
+
+
+def test_covisibility_clustering_localizes_too(tmp_path, strecha_run):
+    out, manifest = strecha_run
+    split = "fountain-P11/fold0"
+    from loc_pipeline.datasets import strecha as strecha_ds
+    splits = {s.name: s for s in strecha_ds.prepare(shared_path("data", "strecha", "fountain-P11"), tmp_path)}
+    queries = splits[split].queries
+    results = localization.main(Path(manifest["sfm"][split]), queries, Path(manifest["pairs_loc"][split]),
+                                Path(manifest["features"][split]), Path(manifest["matches_loc"][split]),
+                                tmp_path / "r.txt", {"covisibility_clustering": True})
+    assert len(read_poses(results)) == len(queries)
+
+
+def test_custom_dataset_from_a_colmap_model(tmp_path, strecha_run):
+    """--dataset custom on a reference model and query list written from the fountain fold."""
+    from loc_pipeline.datasets import strecha as strecha_ds
+    from loc_pipeline.io import write_poses, write_query_list
+    split = strecha_ds.prepare(shared_path("data", "strecha", "fountain-P11"), tmp_path)[1]
+    queries = write_query_list(tmp_path / "queries.txt", split.queries)
+    gt = write_poses(tmp_path / "gt.txt", split.gt, basename=False)
+    code = localize.main(["--dataset", "custom", "--images", str(split.image_dir), "--reference",
+                          str(split.reference_model), "--queries", str(queries), "--gt", str(gt),
+                          "--outputs", str(tmp_path / "out"), "--set", "extract.max_keypoints=2048"])
+    assert code == 0
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["evaluation"]["summary"]["custom"]["day"]["recall"][0] == 100.0
