@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -103,8 +103,11 @@ def sift_features(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
             "scales": size[order], "oris": angle[order]}
 
 
-def extract_image(path: Path, conf: dict) -> dict[str, np.ndarray]:
-    """Features of one image file, keypoints rescaled to the original resolution."""
+def extract_image(path: Path, conf: dict, detect: Callable[[np.ndarray], dict] | None = None) -> dict[str, np.ndarray]:
+    """Features of one image file, keypoints rescaled to the original resolution.
+
+    ``detect`` maps a grayscale uint8 image to features in its pixels (default: OpenCV SIFT with ``conf``).
+    """
     image = read_gray(path)
     height, width = image.shape[:2]
     scale = 1.0
@@ -112,7 +115,7 @@ def extract_image(path: Path, conf: dict) -> dict[str, np.ndarray]:
         scale = conf["resize_max"] / max(width, height)
         size = (int(round(width * scale)), int(round(height * scale)))
         image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    feats = sift_features(image, conf)
+    feats = detect(image) if detect is not None else sift_features(image, conf)
     if scale != 1.0:
         factor = np.array([width / image.shape[1], height / image.shape[0]])
         feats["keypoints"] = (feats["keypoints"] + 0.5) * factor - 0.5
@@ -124,23 +127,33 @@ def extract_image(path: Path, conf: dict) -> dict[str, np.ndarray]:
 
 
 def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[str] | None = None,
-         overwrite: bool = False, skip_unreadable: bool = False) -> Path:
-    """Extract features of ``image_list`` (default: all images) into ``feature_path``; resumes."""
+         overwrite: bool = False, skip_unreadable: bool = False,
+         detector: Callable[[dict], Callable[[np.ndarray], dict]] | None = None, backend: str = "opencv") -> Path:
+    """Extract features of ``image_list`` (default: all images) into ``feature_path``; resumes.
+
+    ``detector(conf)`` builds another backend's detection function (see extract_kornia); ``backend`` names
+    it in the summary and the file's provenance.
+    """
     conf = {**DEFAULT_CONF, **conf}
     image_dir = Path(image_dir)
     names = list(image_list) if image_list is not None else list_images(image_dir)
     if not names:
         raise ImageError(f"{image_dir}: no images found")
-    writer = H5Writer(feature_path, {"extract": conf, "format": FEATURES_FORMAT}, "features", overwrite=overwrite)
+    provenance = {"extract": conf, "format": FEATURES_FORMAT}
+    if backend != "opencv":
+        provenance["extract"] = {**conf, "backend": backend}
+    writer = H5Writer(feature_path, provenance, "features", overwrite=overwrite)
     todo = [n for n in dict.fromkeys(names) if n not in writer.done]
+    detect = detector(conf) if detector is not None and todo else None
     skipped: list[str] = []
     empty = 0
-    estimate = RateEstimate("extract", len(todo), "img")
+    label = "extract" if backend == "opencv" else f"extract ({backend})"
+    estimate = RateEstimate(label, len(todo), "img")
     try:
-        for name in tqdm(todo, desc="extract", unit="img", disable=not todo):
+        for name in tqdm(todo, desc=label, unit="img", disable=not todo):
             estimate.tick()
             try:
-                feats = extract_image(image_dir / name, conf)
+                feats = extract_image(image_dir / name, conf, detect)
             except ImageError as err:
                 if not skip_unreadable:
                     raise
@@ -152,8 +165,8 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
     finally:
         writer.flush()
     writer.finalize()
-    logger.info("extract: %d images (%d new, %d already done, %d skipped unreadable, %d without keypoints) -> %s",
-                len(names), len(todo) - len(skipped), len(names) - len(todo), len(skipped), empty, feature_path)
+    logger.info("%s: %d images (%d new, %d already done, %d skipped unreadable, %d without keypoints) -> %s",
+                label, len(names), len(todo) - len(skipped), len(names) - len(todo), len(skipped), empty, feature_path)
     skipped_file = Path(feature_path).with_name(Path(feature_path).stem + "_skipped.txt")
     if skipped:
         skipped_file.write_text("\n".join(skipped) + "\n")

@@ -9,19 +9,13 @@ six-sigma LAF scale / 3); ``oris`` in degrees as OpenCV's angle (kornia's LAF an
 """
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 from typing import Sequence
 
-import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from .extract import DEFAULT_CONF, ImageError, list_images, read_gray
-from .h5store import H5Writer
-
-logger = logging.getLogger("loc_pipeline")
+from . import extract
 
 BACKEND = "kornia"
 
@@ -65,62 +59,12 @@ class KorniaSIFT:
                 "scores": scores[order], "scales": scales[order], "oris": oris[order]}
 
 
-def extract_image(path: Path, conf: dict, sift: KorniaSIFT) -> dict[str, np.ndarray]:
-    """Features of one image file, resized as ``extract.py`` does and rescaled to the original resolution."""
-    image = read_gray(path)
-    height, width = image.shape[:2]
-    scale = 1.0
-    if conf["resize_max"] and max(width, height) > conf["resize_max"]:
-        scale = conf["resize_max"] / max(width, height)
-        image = cv2.resize(image, (int(round(width * scale)), int(round(height * scale))),
-                           interpolation=cv2.INTER_AREA)
-    feats = sift(image)
-    if scale != 1.0:
-        factor = np.array([width / image.shape[1], height / image.shape[0]])
-        feats["keypoints"] = (feats["keypoints"] + 0.5) * factor - 0.5
-        feats["scales"] = feats["scales"] * float(factor.mean())
-    feats["keypoints"] = feats["keypoints"].astype(np.float32)
-    feats["descriptors"] = feats["descriptors"].astype(conf["descriptor_dtype"])
-    feats["image_size"] = np.array([width, height], np.int64)
-    return feats
-
-
 def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[str] | None = None,
          overwrite: bool = False, skip_unreadable: bool = False, device: str | None = None) -> Path:
-    """Extract features of ``image_list`` (default: all images) into ``feature_path``; resumes, as extract.main.
+    """``extract.main`` with kornia's SIFT: same resizing, resuming, layout and error handling.
 
     ``device``: "cuda", "cpu" or None (CUDA when available). OpenCV-only keys of ``conf``
     (contrast/edge thresholds, octave layers) do not apply to kornia's detector.
     """
-    conf = {**DEFAULT_CONF, **conf}
-    image_dir = Path(image_dir)
-    names = list(image_list) if image_list is not None else list_images(image_dir)
-    if not names:
-        raise ImageError(f"{image_dir}: no images found")
-    provenance = {"extract": {**conf, "backend": BACKEND}}
-    writer = H5Writer(feature_path, provenance, "features", overwrite=overwrite)
-    todo = [n for n in dict.fromkeys(names) if n not in writer.done]
-    skipped: list[str] = []
-    empty = 0
-    sift = KorniaSIFT(conf, resolve_device(device)) if todo else None
-    try:
-        for name in tqdm(todo, desc="extract (kornia)", unit="img", disable=not todo):
-            try:
-                feats = extract_image(image_dir / name, conf, sift)
-            except ImageError as err:
-                if not skip_unreadable:
-                    raise
-                logger.warning("skipping unreadable image: %s", err)
-                skipped.append(name)
-                continue
-            empty += len(feats["keypoints"]) == 0
-            writer.add(name, feats, {"keypoints": {"uncertainty": 1.0}})
-    finally:
-        writer.flush()
-    writer.finalize()
-    logger.info("extract (kornia, %s): %d images (%d new, %d already done, %d skipped unreadable, "
-                "%d without keypoints) -> %s", sift.device if sift else "-", len(names), len(todo) - len(skipped),
-                len(names) - len(todo), len(skipped), empty, feature_path)
-    if skipped:
-        (Path(feature_path).with_name(Path(feature_path).stem + "_skipped.txt")).write_text("\n".join(skipped) + "\n")
-    return Path(feature_path)
+    return extract.main(conf, image_dir, feature_path, image_list, overwrite, skip_unreadable,
+                        detector=lambda c: KorniaSIFT(c, resolve_device(device)), backend=BACKEND)

@@ -44,7 +44,7 @@ def test_blob_centre_in_hloc_convention():
     """A Gaussian blob centred on pixel (50, 40) is reported at (50, 40): (0, 0) = centre of the top-left pixel."""
     yy, xx = np.mgrid[0:120, 0:160].astype(np.float64)
     img = 50 + 180 * np.exp(-((xx - 50) ** 2 + (yy - 40) ** 2) / (2 * 3.0 ** 2))
-    sift = extract_kornia.KorniaSIFT({**extract_kornia.DEFAULT_CONF, "max_keypoints": 4}, torch.device("cpu"))
+    sift = extract_kornia.KorniaSIFT({**extract_kornia.extract.DEFAULT_CONF, "max_keypoints": 4}, torch.device("cpu"))
     feats = sift(np.round(img).astype(np.uint8))
     assert np.abs(feats["keypoints"][0] - [50.0, 40.0]).max() < 0.05
     assert feats["scales"][0] == pytest.approx(2 * 3.0 * 0.9, rel=0.2)
