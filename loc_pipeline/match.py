@@ -21,6 +21,7 @@ from tqdm import tqdm
 import matchers
 
 from .h5store import H5Writer
+from .progress import RateEstimate
 from .io import FormatError, list_h5_names, names_to_pair, names_to_pair_old, open_h5, read_pairs
 
 logger = logging.getLogger("loc_pipeline")
@@ -146,7 +147,9 @@ def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overw
         if batch_size > 1:
             n_matches = _match_batched(model, todo, cache, writer, intrinsics, device, batch_size, name)
         else:
+            estimate = RateEstimate(f"match ({name})", len(todo), "pairs")
             for a, b in tqdm(todo, desc=f"match ({name})", unit="pair", disable=not todo):
+                estimate.tick()
                 K0 = intrinsics.get(a) if intrinsics else None
                 K1 = intrinsics.get(b) if intrinsics else None
                 data = pair_inputs(cache(a), cache(b), K0, K1)
@@ -183,6 +186,7 @@ def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writ
 
     n_matches = 0
     written = None
+    estimate = RateEstimate(f"match ({name})", len(todo), "pairs")
     with ThreadPoolExecutor(1, "match-read") as reader, ThreadPoolExecutor(1, "match-write") as writing, \
             tqdm(total=len(todo), desc=f"match ({name}, batch {batch_size})", unit="pair", disable=not todo) as bar:
         loading = reader.submit(load, batches[0]) if batches else None
@@ -198,6 +202,7 @@ def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writ
                 n_matches += written.result()
             written = writing.submit(store, batch, m0, s0)
             bar.update(len(batch))
+            estimate.tick(len(batch))
         if written is not None:
             n_matches += written.result()
     return n_matches
