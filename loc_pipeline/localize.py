@@ -131,28 +131,26 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
         split.queries = [(q, c) for q, c in split.queries if q not in bad]
     pairs_db = timed("pairs_db", db_pairs, split, conf, out)
     intrinsics = split.intrinsics()
-    matches_db = timed("match_db", match.main, conf["matcher"], pairs_db, features,
-                       out / f"matches-db-{tag}.h5", overwrite, intrinsics, conf["device"], conf["match"]["batch_size"])
+    matches_db = timed("match_db", match.main, conf["matcher"], pairs_db, features, out / f"matches-db-{tag}.h5",
+                       overwrite, intrinsics, conf["device"], conf["match"]["batch_size"])
     pairs_q = timed("pairs_loc", loc_pairs, split, conf, out)
-    inputs = {"image_dir": str(split.image_dir),
-              "queries": str(write_query_list(out / "queries_with_intrinsics.txt", split.queries))}
+    entry = {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
+             "pairs_loc": str(pairs_q), "matches_loc": None, "sfm": None, "image_dir": str(split.image_dir),
+             "queries": str(write_query_list(out / "queries_with_intrinsics.txt", split.queries))}
     try:
         sfm = timed("triangulate", triangulate.main, out / f"sfm-{tag}", split.reference_model, split.image_dir,
                     pairs_db, features, matches_db, conf["triangulation"], overwrite, bad)
     except triangulate.TriangulationError as err:
         logger.warning("WARNING: %s — every query of %s counts as failed", err, split.name)
         results = localization.write_all_failed(split.queries, out / "results.txt", str(err))
-        return {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
-                "pairs_loc": str(pairs_q), "matches_loc": None, "sfm": None, "results": str(results),
-                "log": str(localization.log_path(results)), "warning": str(err), **inputs}
+        return {**entry, "results": str(results), "log": str(localization.log_path(results)), "warning": str(err)}
     matches_loc = timed("match_loc", match.main, conf["matcher"], pairs_q, features,
                         out / f"matches-loc-{tag}.h5", overwrite, intrinsics, conf["device"],
                         conf["match"]["batch_size"])
     results = timed("localize", localization.main, sfm, split.queries, pairs_q, features, matches_loc,
                     out / "results.txt", conf["localization"], overwrite)
-    entry = {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
-             "pairs_loc": str(pairs_q), "matches_loc": str(matches_loc), "sfm": str(sfm), "results": str(results),
-             "log": str(localization.log_path(results)), **inputs}
+    entry.update(matches_loc=str(matches_loc), sfm=str(sfm), results=str(results),
+                 log=str(localization.log_path(results)))
     entry["config_hashes"] = {key: h5_config_hash(Path(entry[key]))
                               for key in ("features", "matches_db", "matches_loc")}
     return entry
@@ -166,7 +164,6 @@ def h5_config_hash(path: Path) -> str:
 
 def versions() -> dict:
     import cv2
-    import h5py
     import pycolmap
     import torch
     return {"loc_pipeline": __version__, "python": platform.python_version(), "torch": torch.__version__,
