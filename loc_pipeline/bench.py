@@ -220,9 +220,9 @@ def bench_matchers(names, sizes, device, floor_rate, repeats, budget_s, quick, l
                 if time.perf_counter() - t0 < budget_s / 2:
                     model(data)
                 times = timed(lambda: model(data), device, repeats, budget_s)
-                ms = 1e3 * statistics.median(times) / b
+                ms = 1e3 * min(times) / b
                 floor_ms = 1e3 * flops / b / floor_rate
-                row[mode] = {"batch": b, "ms_per_pair": ms, "ms_per_pair_min": 1e3 * min(times) / b,
+                row[mode] = {"batch": b, "ms_per_pair": ms, "ms_per_pair_median": 1e3 * statistics.median(times) / b,
                              "repeats": len(times), "gflop_per_pair": flops / b / 1e9, "floor_ms": floor_ms,
                              "x_floor": ms / floor_ms if floor_ms else None, "peak_mib": peak / 2**20,
                              "matches_per_pair": float((out["matches0"] > -1).sum()) / b}
@@ -261,7 +261,7 @@ def bench_ransac(sizes, repeats, budget_s, log) -> list[dict]:
                 nonlocal keep
                 keep = ransac_filter(x0, x1, method, RANSAC_THRESHOLD)
             times = timed(run, torch.device("cpu"), repeats, budget_s)
-            rows.append({"method": method, "n": n, "ms": 1e3 * statistics.median(times), "repeats": len(times),
+            rows.append({"method": method, "n": n, "ms": 1e3 * min(times), "repeats": len(times),
                          "inliers": int(keep.sum()), "true_inliers": int(true.sum()),
                          "true_found": int((keep & true).sum())})
             log(f"{'ransac ' + method:>16} N={n:<5} {rows[-1]['ms']:9.1f} ms, {rows[-1]['inliers']} inliers "
@@ -317,9 +317,11 @@ def bench_match_stage(names, work: Path, quick: bool, keypoints: int, batch_size
                 best[b] = min(best.get(b, float("inf")), time.perf_counter() - t)
         one, many = read_matches(work / f"matches-{name}-1.h5"), read_matches(work / f"matches-{name}-{batch_size}.h5")
         equal = one.keys() == many.keys() and all(np.array_equal(one[k], many[k]) for k in one)
+        differing = sum(int((one[k] != many[k]).sum()) for k in one if k in many and one[k].shape == many[k].shape)
         row = {"matcher": name, "pairs": len(pairs), "pairs_per_s_single": len(pairs) / best[1],
                "pairs_per_s_batched": len(pairs) / best[batch_size], "batch_size": batch_size,
-               "speedup": best[1] / best[batch_size], "same_matches0": equal,
+               "speedup": best[1] / best[batch_size], "same_matches0": equal, "matches0_differing": differing,
+               "matches0_entries": sum(len(m) for m in one.values()),
                "matches_per_pair": float(sum((m > -1).sum() for m in one.values())) / len(pairs)}
         rows.append(row)
         log(f"{'match stage ' + name:>28}: {row['pairs_per_s_single']:.2f} -> {row['pairs_per_s_batched']:.2f} "
@@ -357,7 +359,7 @@ def thread_scaling(n: int, device: torch.device, quick: bool, log) -> list[dict]
             torch.set_num_threads(t)
             rate = gemm_rate(device, [(256, 256, 256)] if quick else [(2048, 2048, 2048)], 2 if quick else 5)
             model(data)
-            ms = 1e3 * statistics.median(timed(lambda: model(data), device, 1 if quick else 3, 0.0))
+            ms = 1e3 * min(timed(lambda: model(data), device, 1 if quick else 3, 0.0))
             floor_ms = 1e3 * counter.get_total_flops() / rate["best_flops"]
             rows.append({"threads": t, "gemm_gflops": rate["best_flops"] / 1e9, "lecot_ms": ms,
                          "x_floor": ms / floor_ms})
@@ -414,8 +416,9 @@ def markdown(result: dict) -> str:
               "| matcher | pairs/s, 1 pair at a time | pairs/s, batched (batch_size) | speed-up | same matches0 "
               "| matches/pair |", "|---|---|---|---|---|---|"]
     for r in s["rows"]:
+        same = f"**no**: {r['matches0_differing']} of {r['matches0_entries']} entries differ"
         lines.append(f"| {r['matcher']} | {_fmt(r['pairs_per_s_single'], 2)} | {_fmt(r['pairs_per_s_batched'], 2)} "
-                     f"({r['batch_size']}) | {_fmt(r['speedup'], 2)} | {'yes' if r['same_matches0'] else '**no**'} "
+                     f"({r['batch_size']}) | {_fmt(r['speedup'], 2)} | {'yes' if r['same_matches0'] else same} "
                      f"| {_fmt(r['matches_per_pair'])} |")
     if result.get("lecot_profile"):
         lines += ["", f"### Where LeCoT's time goes (N = {result['lecot_profile_n']}, torch.profiler self time)", "",
@@ -456,7 +459,8 @@ def targets(result: dict) -> list[dict]:
         out.append({"target": f"match stage ({r['matcher']}) batched >= 2x one pair at a time",
                     "measured": f"x{r['speedup']:.2f}", "met": r["speedup"] >= 2})
         out.append({"target": f"match stage ({r['matcher']}) batched == unbatched matches0",
-                    "measured": str(r["same_matches0"]), "met": r["same_matches0"]})
+                    "measured": "identical" if r["same_matches0"] else
+                    f"{r['matches0_differing']} of {r['matches0_entries']} entries differ", "met": r["same_matches0"]})
     return out
 
 
@@ -515,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
     result["ransac"] = bench_ransac(sizes, repeats, budget, log)
     with tempfile.TemporaryDirectory(dir=args.out) as work:
         result["match_stage"] = bench_match_stage(args.matchers, Path(work), quick, keypoints, args.batch_size,
-                                                  1 if quick else 2, device, log)
+                                                  1 if quick else 3, device, log)
     if "lecot" in args.matchers:
         result["lecot_profile_n"] = 2000 if 2000 in sizes else sizes[len(sizes) // 2]
         result["lecot_profile"] = lecot_profile(result["lecot_profile_n"], device)
