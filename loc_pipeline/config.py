@@ -23,7 +23,7 @@ DEFAULTS: dict[str, Any] = {
         "loc": {"method": "auto", "num_matched": 50, "file": None},
     },
     "matcher": {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True},
-    "match": {"batch_size": 8},
+    "match": {"batch_size": 1},
     "triangulation": dict(triangulate.DEFAULT_CONF),
     "localization": dict(localization.DEFAULT_CONF),
     "evaluation": {"thresholds": None},
