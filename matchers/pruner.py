@@ -36,19 +36,31 @@ class MissingWeightsError(FileNotFoundError):
     """A pruner asked to run without weights; it never runs silently on random ones."""
 
 
-def candidates(desc0: torch.Tensor, desc1: torch.Tensor):
+def candidates(desc0: torch.Tensor, desc1: torch.Tensor, block: int = 1024):
     """1-NN of every keypoint of image 0 in image 1, with Lowe's ratio d1/d2 and the mutual-NN flag.
 
-    Returns ``nn`` (B, N0) indices into image 1, ``ratio`` (B, N0), ``mutual`` (B, N0) bool.
+    The similarity is computed ``block`` rows at a time, so memory grows linearly with N0 (a full
+    N0 × N1 matrix is 256 MiB at 8192 keypoints). Returns ``nn`` (B, N0) indices into image 1,
+    ``ratio`` (B, N0), ``mutual`` (B, N0) bool.
     """
-    sim = descriptor_similarity(desc0, desc1)
-    k = 2 if sim.shape[-1] > 1 else 1
-    top, idx = sim.topk(k, dim=-1)
-    dist = torch.sqrt(torch.clamp(2 * (1 - top), min=0))
-    ratio = dist[..., 0] / dist[..., 1].clamp(min=1e-12) if k == 2 else torch.zeros_like(dist[..., 0])
-    nn = idx[..., 0]
-    back = sim.argmax(dim=1)
-    mutual = torch.gather(back, 1, nn) == torch.arange(nn.shape[1], device=nn.device)[None]
+    b, n0, n1 = desc0.shape[0], desc0.shape[-1], desc1.shape[-1]
+    k = 2 if n1 > 1 else 1
+    nn = desc0.new_empty((b, n0), dtype=torch.long)
+    ratio = desc0.new_zeros((b, n0), dtype=torch.float32)
+    col_best = torch.full((b, n1), -float("inf"), device=desc0.device)
+    col_arg = torch.zeros((b, n1), dtype=torch.long, device=desc0.device)
+    for start in range(0, n0, block):
+        sim = descriptor_similarity(desc0[..., start:start + block], desc1)
+        top, idx = sim.topk(k, dim=-1)
+        nn[:, start:start + block] = idx[..., 0]
+        if k == 2:
+            dist = torch.sqrt(torch.clamp(2 * (1 - top), min=0))
+            ratio[:, start:start + block] = dist[..., 0] / dist[..., 1].clamp(min=1e-12)
+        best, arg = sim.max(dim=1)
+        better = best > col_best
+        col_best = torch.where(better, best, col_best)
+        col_arg = torch.where(better, arg + start, col_arg)
+    mutual = torch.gather(col_arg, 1, nn) == torch.arange(n0, device=nn.device)[None]
     return nn, ratio, mutual
 
 

@@ -163,3 +163,19 @@ def test_register_with_hloc_loads_our_matchers_through_dynamic_load(tmp_path):
                          env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "ok"
+
+
+def test_blockwise_candidates_equal_the_full_matrix():
+    from matchers.nearest_neighbor import descriptor_similarity
+    from matchers.pruner import candidates
+    g = torch.Generator().manual_seed(11)
+    d0 = torch.nn.functional.normalize(torch.randn(2, 32, 300, generator=g), dim=1)
+    d1 = torch.nn.functional.normalize(torch.randn(2, 32, 250, generator=g), dim=1)
+    nn, ratio, mutual = candidates(d0, d1, block=64)
+    sim = descriptor_similarity(d0, d1)
+    top, idx = sim.topk(2, dim=-1)
+    dist = torch.sqrt(2 * (1 - top))
+    torch.testing.assert_close(nn, idx[..., 0])
+    torch.testing.assert_close(ratio, dist[..., 0] / dist[..., 1])
+    expected = torch.gather(sim.argmax(dim=1), 1, idx[..., 0]) == torch.arange(300)[None]
+    assert torch.equal(mutual, expected) and mutual.any()
