@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from . import faults
 from .h5store import H5Writer
 from .progress import RateEstimate
 
@@ -162,6 +163,7 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
                 continue
             empty += len(feats["keypoints"]) == 0
             writer.add(name, feats, {"keypoints": {"uncertainty": 1.0}})
+            faults.checkpoint("extract", writer.added)
     finally:
         writer.flush()
     writer.finalize()

@@ -1,5 +1,7 @@
 """Crash-safe, resumable writing of hloc-layout h5 files.
 
+(``LOC_PIPELINE_FLUSH_ITEMS`` overrides how many items a part holds; the crash tests make parts small.)
+
 Items (an image's features, a pair's matches) are buffered and written in small part files
 ``OUT.h5.parts/part-NNNNNN.h5``, each through a temporary name and an atomic rename, so ``kill -9`` at any
 moment loses at most the unwritten buffer and never leaves a corrupt file. ``finalize`` merges the parts
@@ -24,14 +26,15 @@ class H5Writer:
     """Resumable writer for one h5 output made with one ``config`` (stored as provenance attributes)."""
 
     def __init__(self, path: Path, config: dict, what: str, overwrite: bool = False,
-                 flush_items: int = 64, flush_seconds: float = 30.0):
+                 flush_items: int | None = None, flush_seconds: float = 30.0):
         self.path = Path(path)
         self.parts_dir = self.path.with_name(self.path.name + ".parts")
         self.config = config
         self.what = what
-        self.flush_items = flush_items
+        self.flush_items = flush_items or int(os.environ.get("LOC_PIPELINE_FLUSH_ITEMS", 64))
         self.flush_seconds = flush_seconds
-        self._buffer: list[tuple[str, dict[str, np.ndarray]]] = []
+        self._buffer: list[tuple[str, dict[str, np.ndarray], dict]] = []
+        self.added = 0
         self._last_flush = time.monotonic()
         if overwrite:
             self.path.unlink(missing_ok=True)
@@ -59,6 +62,7 @@ class H5Writer:
         """Queue one item (``name`` may contain '/', giving nested groups as in hloc)."""
         self._buffer.append((name, {k: np.asarray(v) for k, v in datasets.items()}, attrs or {}))
         self.done.add(name)
+        self.added += 1
         if len(self._buffer) >= self.flush_items or time.monotonic() - self._last_flush > self.flush_seconds:
             self.flush()
 

@@ -17,6 +17,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from . import faults
 from .io import atomic_write_text, get_keypoints, get_matches, open_h5, parse_retrieval, write_poses
 
 logger = logging.getLogger("loc_pipeline")
@@ -154,6 +155,7 @@ def main(reference_sfm: Path, queries: list[tuple[str, pycolmap.Camera]], pairs_
             log.flush()
             os.fsync(log.fileno())
             done[query] = entry
+            faults.checkpoint("localize", len(done))
     entries = [done[q] for q, _ in queries]
     write_poses(results, {e["name"]: entry_pose(e) for e in entries if e["success"]})
     write_log(results, entries)

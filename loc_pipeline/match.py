@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 import matchers
 
+from . import faults
 from .h5store import H5Writer
 from .progress import RateEstimate
 from .io import FormatError, list_h5_names, names_to_pair, names_to_pair_old, open_h5, read_pairs
@@ -160,6 +161,7 @@ def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overw
                 s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
                 n_matches += int((m0 > -1).sum())
                 writer.add(names_to_pair(a, b), {"matches0": m0, "matching_scores0": s0})
+                faults.checkpoint("match", writer.added)
     finally:
         writer.flush()
         cache.close()
@@ -182,6 +184,7 @@ def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writ
     def store(batch, m0, s0):
         for i, (a, b) in enumerate(batch):
             writer.add(names_to_pair(a, b), {"matches0": m0[i], "matching_scores0": s0[i]})
+            faults.checkpoint("match", writer.added)
         return int((m0 > -1).sum())
 
     n_matches = 0

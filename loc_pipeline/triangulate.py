@@ -15,6 +15,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from . import faults
 from .io import get_keypoints, get_matches, read_pairs
 from .match import unique_pairs
 
@@ -124,6 +125,7 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path, pairs_path: Path
     if stats["verified"] == 0:
         raise TriangulationError(f"{matches}: no pair has {conf['min_inliers']} matches consistent with the "
                                  f"known poses (max {conf['max_epipolar_error']} px)")
+    faults.checkpoint("triangulate", 0)
     options = pycolmap.IncrementalPipelineOptions()
     rec = pycolmap.triangulate_points(reference, str(database), str(image_dir), str(work),
                                       clear_points=True, options=options, refine_intrinsics=False)

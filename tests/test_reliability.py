@@ -3,7 +3,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -26,17 +25,13 @@ def h5_contents(path: Path) -> dict:
     return out
 
 
-def run_cli(scene: Path, out: Path, kill_when=None, timeout=600) -> int | None:
+def run_cli(scene: Path, out: Path, kill_at: str | None = None, timeout: int = 600) -> int:
+    """Run the CLI in a subprocess; ``kill_at='stage:count'`` makes it SIGKILL itself there (loc_pipeline.faults)."""
     cmd = [sys.executable, "-m", "loc_pipeline.localize", "--data-dir", str(scene), "--outputs", str(out), *ARGS]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + timeout
-    while proc.poll() is None and time.time() < deadline:
-        if kill_when is not None and kill_when(out):
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait()
-            return None
-        time.sleep(0.02)
-    return proc.wait(timeout=5)
+    env = {**os.environ, "LOC_PIPELINE_FLUSH_ITEMS": "4"}
+    if kill_at:
+        env["LOC_PIPELINE_KILL_AT"] = kill_at
+    return subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=timeout).returncode
 
 
 @pytest.fixture(scope="module")
@@ -46,27 +41,16 @@ def scene(tmp_path_factory):
     return root
 
 
-def any_part(pattern):
-    return lambda out: any(out.glob(pattern))
-
-
-KILL_POINTS = {
-    "extracting": any_part("feats-*.h5.parts/part-*.h5"),
-    "matching": any_part("matches-db-*.h5.parts/part-*.h5"),
-    "triangulating": any_part("sfm-*.partial/database.db"),
-    "localizing": lambda out: (out / "results.txt.journal").exists() and (out / "results.txt.journal").stat().st_size > 0,
-}
+KILL_POINTS = ["extract:6", "match:20", "triangulate:0", "localize:2"]
 
 
 def test_sigkill_at_several_points_then_resume_matches_clean_run(scene, tmp_path):
     clean = tmp_path / "clean"
     assert run_cli(scene, clean) == 0
     resumed = tmp_path / "resumed"
-    killed_at = []
-    for name, when in KILL_POINTS.items():
-        if run_cli(scene, resumed, kill_when=when) is None:
-            killed_at.append(name)
-    assert len(killed_at) >= 2, f"the run finished before most kill points: {killed_at}"
+    for point in KILL_POINTS:
+        assert run_cli(scene, resumed, kill_at=point) == -signal.SIGKILL, point
+    assert list(resumed.glob("*.h5.parts")) or list(resumed.glob("*.journal")), "nothing was left to resume from"
     assert run_cli(scene, resumed) == 0
     for path in sorted(clean.glob("*.h5")):
         a, b = h5_contents(path), h5_contents(resumed / path.name)
