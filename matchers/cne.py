@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 
 from .nets import CNeNet
+from .nets._checkpoint import load_strict, read_checkpoint
 from .pruner import PRUNER_CONF, PrunerMatcher
 
 
@@ -15,10 +16,9 @@ class CNe(PrunerMatcher):
         return CNeNet()
 
     def load_net(self, path, conf):
+        state, source = read_checkpoint(path)
         net = CNeNet()
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        state = state.get("state_dict", state)
-        net.load_state_dict({k.removeprefix("module."): v.float() for k, v in state.items()})
+        load_strict(net, state, source)
         return net
 
     def decide(self, out):

@@ -20,3 +20,13 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def strecha_dir() -> Path:
     return shared_path("data", "strecha")
+
+
+@pytest.fixture(scope="module")
+def single_thread():
+    """Run a module's tiny-tensor tests on one torch thread (threads only add contention), then restore."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -17,12 +17,8 @@ from matchers.nets.geometry import (
 
 
 @pytest.fixture(autouse=True, scope="module")
-def single_thread():
+def _one_thread(single_thread):
     """Tiny tensors: threads only add contention on shared CPUs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def random_rotation(gen: torch.Generator, dtype=torch.float64, max_angle: float = 0.5) -> torch.Tensor:

@@ -17,12 +17,8 @@ KEYS_DIR = SHARED / "docs" / "checkpoint_keys"
 
 
 @pytest.fixture(autouse=True, scope="module")
-def single_thread():
+def _one_thread(single_thread):
     """Tiny tensors: threads only add contention on shared CPUs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def keys_file(name: str) -> Path:
