@@ -80,6 +80,30 @@ def test_exact_resume(tiny_dump, tmp_path, model):
         assert torch.equal(v, b["state_dict"][k]), k
 
 
+def test_init_fine_tunes_from_weights(tiny_dump, tmp_path):
+    _train("cne", tiny_dump, tmp_path / "base", 5)
+    base = tmp_path / "base" / "checkpoint.pth"
+    _train("cne", tiny_dump, tmp_path / "ft", 3, ["--init", str(base), "--lr", "0"])
+    a = torch.load(base, weights_only=False)
+    b = torch.load(tmp_path / "ft" / "checkpoint.pth", weights_only=False)
+    assert b["iteration"] == 3
+    learned = [k for k in a["state_dict"] if "running_" not in k and "num_batches" not in k]
+    assert learned
+    for k in learned:
+        assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
+    with pytest.raises(SystemExit, match="not both"):
+        _train("cne", tiny_dump, tmp_path / "x", 1, ["--init", str(base), "--resume", str(base)])
+    with pytest.raises(SystemExit, match="no such file"):
+        _train("cne", tiny_dump, tmp_path / "x", 1, ["--init", str(tmp_path / "missing.pth")])
+
+
+def test_overlapping_pairs_uses_either_direction():
+    views = [tdump.View(n, None, np.eye(3), np.eye(3), np.zeros(3)) for n in ("a", "b", "q")]
+    overlap = {"a": {"b": 0.5}, "q": {"a": 0.35, "b": 0.1}}
+    assert tdump.overlapping_pairs(views, overlap, 0.3) == [(0, 1), (0, 2), (1, 0), (2, 0)]
+    assert tdump.overlapping_pairs(views, overlap, 0.05) == [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
+
+
 def test_cuda_without_gpu_is_a_clear_error(tiny_dump, tmp_path):
     if torch.cuda.is_available():
         pytest.skip("a GPU is present")

@@ -3,7 +3,8 @@
 SIFT (2000 keypoints, contrastThreshold 1e-5), 1-NN by descriptor L2 with ratio d1/d2 and mutual flags,
 intrinsics-normalized coordinates, episym labels, GT relative pose dR = R_j R_i^T and unit dt. Pairs are kept when
 their optical axes differ by less than ``--max-angle`` degrees, the baseline is non-zero and at least
-``--min-inliers`` correspondences are GT inliers (a visibility proxy).
+``--min-inliers`` correspondences are GT inliers (a visibility proxy). Synthetic towns are first restricted to the
+pairs whose rendered covisible share (``scene.json``) is at least ``--min-overlap``: db-db and query-db pairs.
 
 Sources: Strecha ``.camera`` scenes, Middlebury ``*_par.txt``, synthetic towns (seeds ≥ 100; seed 0 is the demo
 scene and is refused), any images + COLMAP model (``custom``), and pure-geometry random scenes (``geometric``).
@@ -92,42 +93,48 @@ def load_colmap(images_dir: Path, model_dir: Path) -> list[View]:
     return views
 
 
-def load_synthetic(seed: int, workdir: Path) -> list[View]:
-    """A synthetic town from ``loc_pipeline.datasets.synthetic.generate`` (db images + COLMAP reference)."""
+def load_synthetic(seed: int, workdir: Path, num_queries: int = 10) -> tuple[list[View], dict[str, dict[str, float]]]:
+    """A synthetic town (``loc_pipeline.datasets.synthetic.generate``): db and query views, and its overlap table.
+
+    The overlap table maps an image name to ``{other name: covisible share}`` from ``scene.json``'s ``db_overlap``
+    (db-db) and ``query_overlap`` (query-db), so that pairs can be chosen by what the renderer knows is shared.
+    """
     if seed == 0:
         raise SystemExit("seed 0 is the demo/test scene and must not be used for training dumps")
+    import json
+
     from loc_pipeline.datasets import synthetic
+    from loc_pipeline.datasets.nvm import qvec_to_rotmat
 
     root = workdir / f"seed{seed}"
-    try:
-        info = synthetic.generate(root, seed, num_db=36, num_day=0, num_night=0)
-    except (ValueError, TypeError):
-        info = synthetic.generate(root, seed)
-    images_dir, model_dir = _find_colmap_layout(root, info)
-    return load_colmap(images_dir, model_dir)
+    synthetic.generate(root, seed, num_db=36, num_day=num_queries, num_night=num_queries)
+    info = json.loads((root / "scene.json").read_text())
+    views = load_colmap(root / "images_upright", root / "3D-models" / "reference")
+    intr = {}
+    for f in sorted((root / "queries").glob("*_queries_with_intrinsics.txt")):
+        for line in f.read_text().splitlines():
+            name, _, _, _, fx, fy, cx, cy = line.split()
+            intr[name] = np.array([[float(fx), 0, float(cx) - 0.5], [0, float(fy), float(cy) - 0.5], [0, 0, 1]])
+    for line in (root / "gt" / "query_poses.txt").read_text().splitlines():
+        name, *vals = line.split()
+        q, t = np.array(vals[:4], float), np.array(vals[4:], float)
+        views.append(View(name, root / "images_upright" / name, intr[name], qvec_to_rotmat(q), t))
+    overlap: dict[str, dict[str, float]] = {}
+    for name, rows in info["db_overlap"].items():
+        overlap.setdefault(name, {}).update({o: float(c) for o, c in rows})
+    for name, entry in info["query_overlap"].items():
+        overlap.setdefault(name, {}).update({o: float(c) for o, c in entry["covisible"]})
+    return views, overlap
 
 
-def _find_colmap_layout(root: Path, info) -> tuple[Path, Path]:
-    if isinstance(info, dict):
-        images = info.get("images") or info.get("db_images") or info.get("image_dir")
-        model = info.get("model") or info.get("reference") or info.get("sfm")
-        if images and model:
-            return Path(images), Path(model)
-    models = [p.parent for p in root.rglob("cameras.*") if (p.parent / f"images{p.suffix}").exists()]
-    if not models:
-        raise SystemExit(f"no COLMAP model found under {root}")
-    model = models[0]
-    names = _model_image_names(model)
-    for d in [root, *[p for p in root.rglob("*") if p.is_dir()]]:
-        if names and all((d / n).exists() for n in names[:3]):
-            return d, model
-    raise SystemExit(f"could not locate the images of {model}")
+def overlapping_pairs(views: list[View], overlap: dict[str, dict[str, float]], min_overlap: float
+                      ) -> list[tuple[int, int]]:
+    """Ordered index pairs whose covisible share (in either direction) is at least ``min_overlap``."""
+    def share(a: str, b: str) -> float:
+        return max(overlap.get(a, {}).get(b, 0.0), overlap.get(b, {}).get(a, 0.0))
 
-
-def _model_image_names(model: Path) -> list[str]:
-    import pycolmap
-
-    return sorted(im.name for im in pycolmap.Reconstruction(str(model)).images.values())
+    return [(i, j) for i, j in itertools.permutations(range(len(views)), 2)
+            if share(views[i].name, views[j].name) >= min_overlap]
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -213,9 +220,12 @@ def _skew(t):
 
 
 def dump_views(views: list[View], max_angle: float, min_inliers: int, num_kp: int, max_pairs: int | None,
-               rng: np.random.Generator, desc: str = "") -> list[dict]:
-    """All ordered pairs of ``views`` that pass the overlap test, as OANet records."""
-    cand = [(i, j) for i, j in itertools.permutations(range(len(views)), 2)
+               rng: np.random.Generator, desc: str = "", candidates: list[tuple[int, int]] | None = None
+               ) -> list[dict]:
+    """Ordered pairs of ``views`` (all, or ``candidates``) that pass the overlap test, as OANet records."""
+    if candidates is None:
+        candidates = list(itertools.permutations(range(len(views)), 2))
+    cand = [(i, j) for i, j in candidates
             if axis_angle_deg(views[i], views[j]) < max_angle and relative_pose(views[i], views[j])[2] > 1e-5]
     if max_pairs is not None and len(cand) > max_pairs:
         cand = [cand[k] for k in sorted(rng.permutation(len(cand))[:max_pairs])]
@@ -314,6 +324,10 @@ def main(argv=None) -> int:
     p.add_argument("--max-angle", type=float, default=60.0)
     p.add_argument("--min-inliers", type=int, default=15)
     p.add_argument("--max-pairs", type=int, default=None, help="per scene, random subset")
+    p.add_argument("--min-overlap", type=float, default=0.3,
+                   help="synthetic: keep pairs whose rendered covisible share is at least this (scene.json)")
+    p.add_argument("--num-queries", type=int, default=10,
+                   help="synthetic: day and night query views per town, paired with the db views they overlap")
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--workdir", type=Path, default=None, help="synthetic: keep the rendered towns here")
     p.add_argument("--out", type=Path, required=True)
@@ -342,8 +356,9 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             work = a.workdir or Path(tmp)
             for s in a.seeds:
-                got = dump_views(load_synthetic(s, work), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs,
-                                 rng, f"seed{s}")
+                views, overlap = load_synthetic(s, work, a.num_queries)
+                got = dump_views(views, a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, f"seed{s}",
+                                 overlapping_pairs(views, overlap, a.min_overlap))
                 print(f"seed {s}: {len(got)} pairs", file=sys.stderr)
                 pairs += got
     elif a.dataset == "custom":

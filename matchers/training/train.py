@@ -86,6 +86,16 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None) -> dict:
     return metrics.summarize(rows)
 
 
+def init_state_dict(path: Path, device: torch.device) -> dict:
+    """float32 weights from a training checkpoint or a bundled fp16 file, for ``--init``."""
+    if not path.exists():
+        raise SystemExit(f"--init {path}: no such file")
+    ck = torch.load(path, map_location=device, weights_only=False)
+    if not isinstance(ck, dict) or "state_dict" not in ck:
+        raise SystemExit(f"--init {path}: not a checkpoint (no 'state_dict' key)")
+    return {k: v.float() if v.is_floating_point() else v for k, v in ck["state_dict"].items()}
+
+
 def save_checkpoint(path: Path, net, opt, sched: Schedule, it: int, best: float, rng: np.random.Generator,
                     args: dict, extra: dict | None = None) -> None:
     state = {
@@ -133,6 +143,9 @@ def parse_args(argv=None):
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--resume", type=Path, default=None, help="checkpoint.pth to continue from")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from these weights (a training checkpoint or a bundled .pth) with a fresh optimizer "
+                        "and schedule, i.e. fine-tune")
     p.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this wall time")
     p.add_argument("--stop-at", type=int, default=None,
                    help="interrupt at this iteration (checkpointed; continue with --resume and the same --iters)")
@@ -175,6 +188,10 @@ def train(a) -> dict:
     scaler = torch.amp.GradScaler("cuda") if a.amp else None
     loss_fn = LOSSES[a.model]
     start, best, best_f = 0, -1.0, -1.0
+    if a.init and a.resume:
+        raise SystemExit("give --init (fine-tune from weights) or --resume (continue a run), not both")
+    if a.init:
+        net.load_state_dict(init_state_dict(a.init, device))
     if a.resume:
         ck = torch.load(a.resume, map_location=device, weights_only=False)
         net.load_state_dict(ck["state_dict"])
