@@ -35,7 +35,6 @@ from . import match as match_stage
 from .io import write_pairs
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
 DOCS = ROOT / "docs" / "benchmarks.md"
 MATCHERS = ["nearest_neighbor", "cne", "oanet", "lecot"]
 SIZES = [512, 1000, 2000, 4096, 8192]
@@ -269,16 +268,29 @@ def bench_ransac(sizes, repeats, budget_s, log) -> list[dict]:
     return rows
 
 
-def features_file(path: Path, quick: bool, keypoints: int) -> tuple[Path, list[str], str]:
-    """A small features file: SIFT on the Strecha fountain-P11 images if ../shared has them, else random."""
-    images = SHARED / "data" / "strecha" / "fountain-P11" / "images"
-    if images.is_dir() and not quick:
+def stage_inputs(work: Path, quick: bool, keypoints: int) -> tuple[Path, list[tuple[str, str]], str]:
+    """Features and pairs for the match-stage benchmark.
+
+    The embedded scene (``datasets.synthetic``, seed 0): SIFT on its 20 queries and the db images, each query paired
+    with its 3 most covisible db images (``scene.json``), as localization would match them. ``--quick`` uses random
+    features on 4 images instead.
+    """
+    path = work / "features.h5"
+    if not quick:
+        import json
+
         from . import extract
-        names = extract.list_images(images)
-        extract.main({"max_keypoints": keypoints}, images, path, names)
-        return path, names, f"SIFT (max {keypoints}) on {len(names)} Strecha fountain-P11 images"
+        from .datasets import synthetic
+
+        root = synthetic.generate(work / "embedded_scene", seed=0)
+        overlap = json.loads((root / "scene.json").read_text())["query_overlap"]
+        pairs = [(q, db) for q, entry in sorted(overlap.items()) for db, _ in entry["covisible"][:3]]
+        names = sorted({n for pair in pairs for n in pair})
+        extract.main({"max_keypoints": keypoints}, root / "images_upright", path, names)
+        return path, pairs, (f"SIFT (max {keypoints}) on the embedded scene: {len(overlap)} queries x their 3 most "
+                             f"covisible db images")
     rng = np.random.default_rng(0)
-    names = [f"random/{i:04d}.jpg" for i in range(4 if quick else 11)]
+    names = [f"random/{i:04d}.jpg" for i in range(4)]
     with h5py.File(path, "w") as f:
         for name in names:
             g = f.create_group(name)
@@ -287,8 +299,8 @@ def features_file(path: Path, quick: bool, keypoints: int) -> tuple[Path, list[s
             g["keypoints"] = (rng.random((keypoints, 2)) * IMAGE_SIZE).astype(np.float32)
             g["scores"] = rng.random(keypoints).astype(np.float32)
             g["image_size"] = np.array(IMAGE_SIZE, np.int64)
-    why = "--quick" if quick else f"{images} not found"
-    return path, names, f"random features ({keypoints} per image, {len(names)} images; {why})"
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    return path, pairs, f"random features ({keypoints} per image, {len(names)} images; --quick)"
 
 
 def read_matches(path: Path) -> dict[str, np.ndarray]:
@@ -301,8 +313,7 @@ def read_matches(path: Path) -> dict[str, np.ndarray]:
 def bench_match_stage(names, work: Path, quick: bool, keypoints: int, batch_size: int, repeats: int,
                       device: torch.device, log) -> dict:
     """End-to-end pairs/s of ``match.main`` (h5 read to h5 write), one pair at a time vs batched."""
-    features, images, source = features_file(work / "features.h5", quick, keypoints)
-    pairs = [(a, b) for i, a in enumerate(images) for b in images[i + 1:]]
+    features, pairs, source = stage_inputs(work, quick, keypoints)
     pairs_path = write_pairs(work / "pairs.txt", pairs)
     rows = []
     for name in names:
