@@ -176,8 +176,9 @@ def _run_job(job, spec):
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
         rows = evaluate_model(net, name, pairs, ransac=ransac)
-    print(f"{name}: {time.time() - t0:.1f} s", file=sys.stderr)
-    return name, metrics.summarize(rows)
+    label = f"{name} ({Path(weights).name})" if weights else name
+    print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
+    return label, metrics.summarize(rows)
 
 
 if __name__ == "__main__":
