@@ -80,17 +80,21 @@ def load_colmap(images_dir: Path, model_dir: Path) -> list[View]:
     rec = pycolmap.Reconstruction(str(model_dir))
     views = []
     for image in sorted(rec.images.values(), key=lambda im: im.name):
-        cam = rec.cameras[image.camera_id]
         pose = image.cam_from_world
         pose = pose() if callable(pose) else pose
-        K = np.array(cam.calibration_matrix(), dtype=np.float64)
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
         path = images_dir / image.name
         if not path.exists():
             continue
-        views.append(View(image.name, path, K, np.array(pose.rotation.matrix()), np.array(pose.translation)))
+        views.append(_colmap_view(image.name, path, rec.cameras[image.camera_id], pose))
     return views
+
+
+def _colmap_view(name: str, path: Path, camera, cam_from_world) -> View:
+    """A View from a pycolmap camera and pose, with COLMAP's 0.5 pixel principal-point offset removed."""
+    K = np.array(camera.calibration_matrix(), dtype=np.float64)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return View(name, path, K, np.array(cam_from_world.rotation.matrix()), np.array(cam_from_world.translation))
 
 
 def load_synthetic(seed: int, workdir: Path, num_queries: int = 10) -> tuple[list[View], dict[str, dict[str, float]]]:
@@ -104,21 +108,16 @@ def load_synthetic(seed: int, workdir: Path, num_queries: int = 10) -> tuple[lis
     import json
 
     from loc_pipeline.datasets import synthetic
-    from loc_pipeline.datasets.nvm import qvec_to_rotmat
+    from loc_pipeline.datasets.layout import read_queries
+    from loc_pipeline.io import read_poses
 
     root = workdir / f"seed{seed}"
     synthetic.generate(root, seed, num_db=36, num_day=num_queries, num_night=num_queries)
     info = json.loads((root / "scene.json").read_text())
     views = load_colmap(root / "images_upright", root / "3D-models" / "reference")
-    intr = {}
-    for f in sorted((root / "queries").glob("*_queries_with_intrinsics.txt")):
-        for line in f.read_text().splitlines():
-            name, _, _, _, fx, fy, cx, cy = line.split()
-            intr[name] = np.array([[float(fx), 0, float(cx) - 0.5], [0, float(fy), float(cy) - 0.5], [0, 0, 1]])
-    for line in (root / "gt" / "query_poses.txt").read_text().splitlines():
-        name, *vals = line.split()
-        q, t = np.array(vals[:4], float), np.array(vals[4:], float)
-        views.append(View(name, root / "images_upright" / name, intr[name], qvec_to_rotmat(q), t))
+    gt = read_poses(root / "gt" / "query_poses.txt")
+    views += [_colmap_view(name, root / "images_upright" / name, camera, gt[name])
+              for name, camera in read_queries(root)[0]]
     overlap: dict[str, dict[str, float]] = {}
     for name, rows in info["db_overlap"].items():
         overlap.setdefault(name, {}).update({o: float(c) for o, c in rows})

@@ -20,10 +20,9 @@ import torch
 from tqdm import tqdm
 
 from . import metrics
-from .data import CorrespondenceDataset, collate
-from .evaluate import build_model, evaluate_model
+from .data import CorrespondenceDataset, collate, read_pairs
+from .evaluate import build_model, evaluate_model, load_model
 from .losses import LOSSES
-from .data import read_pairs
 
 RELEASED = {"warmup_iters": 100000, "milestones": (200000, 400000), "gamma": 0.4, "warmup_factor": 0.01,
             "total": 500000}
@@ -84,16 +83,6 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None) -> dict:
         net.to(dev)
     net.train(was)
     return metrics.summarize(rows)
-
-
-def init_state_dict(path: Path, device: torch.device) -> dict:
-    """float32 weights from a training checkpoint or a bundled fp16 file, for ``--init``."""
-    if not path.exists():
-        raise SystemExit(f"--init {path}: no such file")
-    ck = torch.load(path, map_location=device, weights_only=False)
-    if not isinstance(ck, dict) or "state_dict" not in ck:
-        raise SystemExit(f"--init {path}: not a checkpoint (no 'state_dict' key)")
-    return {k: v.float() if v.is_floating_point() else v for k, v in ck["state_dict"].items()}
 
 
 def save_checkpoint(path: Path, net, opt, sched: Schedule, it: int, best: float, rng: np.random.Generator,
@@ -191,7 +180,9 @@ def train(a) -> dict:
     if a.init and a.resume:
         raise SystemExit("give --init (fine-tune from weights) or --resume (continue a run), not both")
     if a.init:
-        net.load_state_dict(init_state_dict(a.init, device))
+        if not a.init.exists():
+            raise SystemExit(f"--init {a.init}: no such file")
+        net.load_state_dict(load_model(a.model, a.init).state_dict())
     if a.resume:
         ck = torch.load(a.resume, map_location=device, weights_only=False)
         net.load_state_dict(ck["state_dict"])
