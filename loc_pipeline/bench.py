@@ -303,11 +303,30 @@ def stage_inputs(work: Path, quick: bool, keypoints: int) -> tuple[Path, list[tu
     return path, pairs, f"random features ({keypoints} per image, {len(names)} images; --quick)"
 
 
-def read_matches(path: Path) -> dict[str, np.ndarray]:
+def read_matches(path: Path, key: str = "matches0") -> dict[str, np.ndarray]:
+    """Every pair's ``matches0`` (or ``matching_scores0``) of a matches file, by h5 path."""
     out = {}
     with h5py.File(path, "r") as f:
-        f.visititems(lambda k, v: out.__setitem__(k, v[()]) if k.endswith("/matches0") else None)
+        f.visititems(lambda k, v: out.__setitem__(k, v[()]) if k.endswith(f"/{key}") else None)
     return out
+
+
+def flip_margin(one: dict, many: dict, scores_one: dict, scores_many: dict) -> float:
+    """Largest distance from 0.5 (every pruner's decision boundary) of the kept side's score where decisions differ.
+
+    A flip from rounding keeps a candidate whose score is near 0.5; 0.0 when nothing differs.
+    """
+    worst = 0.0
+    for k, m1 in one.items():
+        m2 = many.get(k)
+        if m2 is None or m2.shape != m1.shape:
+            continue
+        differ = m1 != m2
+        if differ.any():
+            s1, s2 = scores_one[k.replace("matches0", "matching_scores0")], scores_many[k.replace("matches0", "matching_scores0")]
+            kept = np.where(m1[differ] > -1, s1[differ], s2[differ])
+            worst = max(worst, float(np.abs(kept - 0.5).max()))
+    return worst
 
 
 def bench_match_stage(names, work: Path, quick: bool, keypoints: int, batch_size: int, repeats: int,
@@ -326,12 +345,15 @@ def bench_match_stage(names, work: Path, quick: bool, keypoints: int, batch_size
                 t = time.perf_counter()
                 match_stage.main(conf, pairs_path, features, out, overwrite=True, device=str(device), batch_size=b)
                 best[b] = min(best.get(b, float("inf")), time.perf_counter() - t)
-        one, many = read_matches(work / f"matches-{name}-1.h5"), read_matches(work / f"matches-{name}-{batch_size}.h5")
+        files = (work / f"matches-{name}-1.h5", work / f"matches-{name}-{batch_size}.h5")
+        one, many = (read_matches(f) for f in files)
         equal = one.keys() == many.keys() and all(np.array_equal(one[k], many[k]) for k in one)
         differing = sum(int((one[k] != many[k]).sum()) for k in one if k in many and one[k].shape == many[k].shape)
+        margin = flip_margin(one, many, *(read_matches(f, "matching_scores0") for f in files))
         row = {"matcher": name, "pairs": len(pairs), "pairs_per_s_single": len(pairs) / best[1],
                "pairs_per_s_batched": len(pairs) / best[batch_size], "batch_size": batch_size,
                "speedup": best[1] / best[batch_size], "same_matches0": equal, "matches0_differing": differing,
+               "flip_max_distance_from_0.5": margin,
                "matches0_entries": sum(len(m) for m in one.values()),
                "matches_per_pair": float(sum((m > -1).sum() for m in one.values())) / len(pairs)}
         rows.append(row)

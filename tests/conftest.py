@@ -1,12 +1,21 @@
 """Shared fixtures: the ../shared data beside the project (skipped with a message where absent)."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
+
+
+def pytest_configure(config):
+    """``LOC_PIPELINE_TEST_THREADS=N``: run torch on N threads (the second, other-kernel pass uses it)."""
+    threads = os.environ.get("LOC_PIPELINE_TEST_THREADS")
+    if threads:
+        import torch
+        torch.set_num_threads(int(threads))
 
 
 def shared_path(*parts: str) -> Path:

@@ -8,6 +8,7 @@ import torch
 
 from loc_pipeline import bench, match
 from loc_pipeline.io import write_pairs
+from numerics import SCORE_TOL, assert_decisions_agree
 
 
 @pytest.fixture(autouse=True)
@@ -28,7 +29,11 @@ def test_quick_writes_json_and_markdown_outside_docs(tmp_path):
     assert all(r["n"] == 64 and r["single"]["ms_per_pair"] > 0 and r["single"]["gflop_per_pair"] > 0
                for r in result["matchers"] if r["matcher"] != "nearest_neighbor")
     assert {r["method"] for r in result["ransac"]} <= {"opencv", "pycolmap"} and result["ransac"]
-    assert all(r["same_matches0"] for r in result["match_stage"]["rows"])
+    for r in result["match_stage"]["rows"]:
+        # batched and one-by-one take different kernels: decisions may flip only rarely and next to the threshold
+        assert r["matches0_differing"] <= max(2, 0.02 * r["matches0_entries"]), r
+        if r["matcher"] in SCORE_TOL:
+            assert r["flip_max_distance_from_0.5"] <= SCORE_TOL[r["matcher"]], r
     assert result["gemm"]["best_flops"] > 0 and result["machine"]["threads"] == 1
     text = (tmp_path / "out" / "bench.md").read_text()
     assert "| lecot | 64 |" in text and "--quick" in text and "GFLOP/s" in text
@@ -56,6 +61,7 @@ def features(path, sizes):
     return [f"img{i}.jpg" for i in range(len(sizes))]
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("name", ["nearest_neighbor", "lecot", "oanet", "cne"])
 def test_batched_match_stage_equals_one_pair_at_a_time(tmp_path, name):
     sizes = [(96, (640, 480))] * 4 + [(80, (640, 480)), (96, (800, 600))]
@@ -75,8 +81,13 @@ def test_batched_match_stage_equals_one_pair_at_a_time(tmp_path, name):
                                             for k in stored[batch_size]}
     assert len(stored[1]) == 15 and stored[1].keys() == stored[4].keys()
     for key in stored[1]:
-        np.testing.assert_array_equal(stored[4][key], stored[1][key], err_msg=key)
-        np.testing.assert_allclose(stored[4, "scores"][key], stored[1, "scores"][key], atol=5e-3, rtol=0, err_msg=key)
+        a, b = (stored[4][key], stored[4, "scores"][key]), (stored[1][key], stored[1, "scores"][key])
+        if name == "nearest_neighbor":
+            same = a[0] == b[0]
+            assert (~same).sum() <= 2, f"{key}: {(~same).sum()} NN matches differ between batch sizes"
+            np.testing.assert_allclose(a[1][same], b[1][same], atol=1e-5, rtol=0, err_msg=key)
+        else:
+            assert_decisions_agree(*a, *b, score_atol=SCORE_TOL[name], margin=SCORE_TOL[name], label=key)
     if name == "nearest_neighbor":
         assert sum((m > -1).sum() for m in stored[1].values()) > 100
 

@@ -15,6 +15,8 @@ from matchers.nets.geometry import (
     weighted_eight_point,
 )
 
+pytestmark = pytest.mark.numerics  # rerun under other kernels (tests/test_other_kernels.py)
+
 
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread(single_thread):

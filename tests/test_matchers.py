@@ -10,6 +10,9 @@ import torch
 import matchers
 from matchers.base import ConfigError
 from matchers.pruner import MissingWeightsError
+from numerics import SCORE_TOL, assert_decisions_agree
+
+pytestmark = pytest.mark.numerics  # rerun under other kernels (tests/test_other_kernels.py)
 
 PRUNERS = ["lecot", "oanet", "cne"]
 
@@ -68,13 +71,15 @@ def test_small_input_nn_fallback():
 
 @pytest.mark.parametrize("name", PRUNERS)
 def test_batched_equals_one_by_one(random_models, name):
+    """A batch of 3 and one pair at a time take different kernels: scores agree, decisions up to rare rounding flips."""
     model = random_models[name]
     data = pair_data(96, 80, batch=3, seed=3)
     batched = model(data)
     for k in range(3):
         single = model({key: v[k:k + 1] for key, v in data.items()})
-        torch.testing.assert_close(batched["matches0"][k], single["matches0"][0])
-        torch.testing.assert_close(batched["matching_scores0"][k], single["matching_scores0"][0], atol=5e-3, rtol=0)
+        assert_decisions_agree(batched["matches0"][k], batched["matching_scores0"][k], single["matches0"][0],
+                               single["matching_scores0"][0], score_atol=SCORE_TOL[name], margin=SCORE_TOL[name],
+                               label=f"{name} pair {k}")
 
 
 def test_intrinsics_are_used_when_given(random_models):

@@ -6,6 +6,8 @@ import torch
 import matchers
 from matchers.base import ConfigError
 
+pytestmark = pytest.mark.numerics  # rerun under other kernels (tests/test_other_kernels.py)
+
 
 def brute_force(d0, d1, ratio, distance, mutual):
     dist = np.linalg.norm(d0.T[:, None] - d1.T[None], axis=-1)

@@ -12,6 +12,8 @@ from matchers.nets import CNeNet, LeCoTNet, OANetNet, episym
 from matchers.nets._checkpoint import CheckpointMismatchError
 from matchers.nets.lecot import Attention
 
+pytestmark = pytest.mark.numerics  # rerun under other kernels (tests/test_other_kernels.py)
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 KEYS_DIR = SHARED / "docs" / "checkpoint_keys"
 

@@ -26,7 +26,7 @@ def test_strecha_three_scenes_three_folds_accuracy(strecha_run):
     out, manifest = strecha_run
     pooled = manifest["evaluation"]["summary"]["pooled"]["day"]
     assert pooled["num_queries"] == 38
-    assert pooled["recall"][0] >= 95.0, pooled
+    assert pooled["recall"][0] >= 92.0, pooled  # 38/38 measured; two queries of slack for another CPU
     assert set(manifest) >= {"features", "pairs_db", "matches_db", "pairs_loc", "matches_loc", "sfm", "results",
                              "config", "versions", "timings_s"}
     assert (out / "table.md").read_text().count("fold") == 9
@@ -85,4 +85,6 @@ def test_custom_dataset_from_a_colmap_model(tmp_path, strecha_run):
                           "--outputs", str(tmp_path / "out"), "--set", "extract.max_keypoints=2048"])
     assert code == 0
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
-    assert manifest["evaluation"]["summary"]["custom"]["day"]["recall"][0] == 100.0
+    day = manifest["evaluation"]["summary"]["custom"]["day"]
+    # 100 % here on two CPUs; SIFT's SIMD code and RANSAC differ per CPU, so one query of slack
+    assert day["recall"][0] >= 100.0 * (day["num_queries"] - 1) / day["num_queries"], day

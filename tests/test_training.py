@@ -147,6 +147,7 @@ def test_bundled_model_beats_nn_ransac():
     import cv2
     from matchers.training.evaluate import evaluate_baseline, evaluate_model, load_model
 
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
     views = tdump.load_strecha(castle)[:6]
     pairs = tdump.dump_views(views, 60.0, 15, 2000, None, np.random.default_rng(0))
@@ -157,4 +158,5 @@ def test_bundled_model_beats_nn_ransac():
     for m in bundled:
         cv2.setRNGSeed(0)
         scores[m] = metrics.summarize(evaluate_model(load_model(m), m, pairs))["mAP20_ransac"]
+    torch.set_num_threads(threads)
     assert max(scores.values()) > base, (scores, base)
