@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import __version__, config as config_mod, datasets, evaluate, extract, localization, match, pairs, triangulate
+from . import __version__, config as config_mod, datasets, evaluate, extract, localization, lock, match, pairs, triangulate
 from .datasets.base import Split
 from .io import atomic_write_json, atomic_write_text, config_hash, read_poses, write_query_list
 
@@ -176,8 +176,14 @@ def run(args: argparse.Namespace) -> dict:
     dataset = args.dataset or conf.get("dataset") or "synthetic"
     check_device(conf["device"])
     out = Path(args.outputs or Path("outputs") / dataset / conf["matcher"]["name"])
-    out.mkdir(parents=True, exist_ok=True)
+    with lock.hold(out):
+        return run_locked(args, conf, dataset, out)
+
+
+def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) -> dict:
+    """The whole job on the output folder ``out``, which this process holds (``lock.hold``)."""
     options = {"seed": args.seed, "folds": args.folds, "images": args.images, "reference": args.reference,
+               "config": conf,
                "queries": args.queries, "gt": args.gt, "pairs_db": args.pairs_db,
                "pairs_loc": args.pairs_loc or conf["pairs"]["loc"]["file"]}
     start = time.perf_counter()

@@ -122,3 +122,28 @@ def test_same_inputs_same_matches(name):
             "image_size1": torch.tensor([[640.0, 480.0]])}
     a, b = model(name)(data), model(name)(data)
     assert torch.equal(a["matches0"], b["matches0"]) and torch.equal(a["matching_scores0"], b["matching_scores0"])
+
+
+def test_second_run_on_one_folder_is_refused_until_the_first_dies(scene, tmp_path):
+    """Two runs on one --outputs: the second exits at once naming the first; after kill -9 a new run resumes."""
+    out = tmp_path / "shared-out"
+    cmd = [sys.executable, "-m", "loc_pipeline.localize", "--data-dir", str(scene), "--outputs", str(out), *ARGS]
+    env = {**os.environ, "LOC_PIPELINE_FLUSH_ITEMS": "4", "LOC_PIPELINE_PAUSE_AT": "match:8"}
+    first = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in first.stderr:
+            if "paused at match:" in line:
+                break
+        else:
+            pytest.fail(f"the first run ended (rc {first.wait()}) before it reached the match stage")
+        second = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert second.returncode != 0
+        assert str(out) in second.stderr and f"pid {first.pid}" in second.stderr, second.stderr
+        assert first.poll() is None, "the refused run must not disturb the running one"
+    finally:
+        first.kill()
+        first.wait()
+    assert first.returncode == -signal.SIGKILL
+    assert list(out.glob("*.h5.parts")), "the killed run left nothing to resume from"
+    assert run_cli(scene, out) == 0
+    assert (out / "results.txt").exists() and not list(out.glob("*.parts"))
