@@ -160,3 +160,63 @@ def test_bundled_model_beats_nn_ransac():
         scores[m] = metrics.summarize(evaluate_model(load_model(m), m, pairs))["mAP20_ransac"]
     torch.set_num_threads(threads)
     assert max(scores.values()) > base, (scores, base)
+
+
+def test_val_metric_with_ransac_selects_and_logs(tiny_dump, tmp_path):
+    args = ["--val", str(tiny_dump), "--val-every", "2", "--val-metric", "mAP5_ransac"]
+    summary = _train("cne", tiny_dump, tmp_path, 4, args)
+    with open(tmp_path / "log.csv") as f:
+        vals = [r for r in csv.DictReader(f) if r["val_mAP5_ransac"]]
+    assert len(vals) == 2 and all(0.0 <= float(r["val_mAP5_ransac"]) <= 1.0 for r in vals)
+    assert summary["best_acc"] == max(float(r["val_mAP5_ransac"]) for r in vals)
+
+
+@pytest.mark.skipif(not __import__("matchers.training.train", fromlist=["cpu_has_bf16"]).cpu_has_bf16(),
+                    reason="this CPU has no bf16 units (AVX512-BF16 / AMX): --amp on CPU is refused there")
+def test_cpu_bf16_autocast_trains(tiny_dump, tmp_path):
+    summary = _train("lecot", tiny_dump, tmp_path, 3, ["--amp"])
+    assert summary["iterations"] == 3
+    ck = torch.load(tmp_path / "checkpoint.pth", weights_only=False)
+    assert all(v.dtype == torch.float32 for v in ck["state_dict"].values() if v.is_floating_point())
+
+
+def test_cpu_amp_without_bf16_units_is_refused(tiny_dump, tmp_path, monkeypatch):
+    from matchers.training import train as train_mod
+    monkeypatch.setattr(train_mod, "cpu_has_bf16", lambda: False)
+    with pytest.raises(SystemExit, match="bf16 units"):
+        _train("cne", tiny_dump, tmp_path, 1, ["--amp"])
+
+
+def test_night_like_is_dark_noisy_uneven_and_deterministic():
+    from loc_pipeline.photometric import night_like, night_seed
+    rng = np.random.default_rng(0)
+    day = np.clip(rng.normal(150, 40, size=(120, 160)), 0, 255).astype(np.uint8)
+    night = night_like(day, night_seed("a.jpg", 0))
+    assert night.shape == day.shape and night.dtype == np.uint8
+    assert night.mean() < 0.5 * day.mean()
+    assert np.array_equal(night, night_like(day, night_seed("a.jpg", 0)))
+    assert not np.array_equal(night, night_like(day, night_seed("b.jpg", 0)))
+    flat = night_like(np.full((120, 160), 200, np.uint8), 7).astype(float)
+    quads = [flat[:60, :80].mean(), flat[:60, 80:].mean(), flat[60:, :80].mean(), flat[60:, 80:].mean()]
+    assert max(quads) > 1.3 * min(quads), quads  # uneven light
+    colour = night_like(np.full((8, 8, 3), 128, np.uint8), 1)
+    assert colour.shape == (8, 8, 3)
+    with pytest.raises(ValueError, match="uint8"):
+        night_like(day.astype(np.float32), 0)
+
+
+def test_kitti_loader_and_frame_gap_pairs():
+    seq = SHARED / "data" / "train" / "kitti-1"
+    if not seq.is_dir():
+        pytest.skip(f"real data not found at {seq} (the shared data folder is absent on this machine)")
+    views = tdump.load_kitti(seq)
+    assert len(views) == 51 and views[0].K[0, 0] == pytest.approx(707.0912)
+    np.testing.assert_allclose(views[0].R, np.eye(3), atol=1e-9)
+    centre = -views[1].R.T @ views[1].t
+    np.testing.assert_allclose(centre, [-1.401751e-02, -2.820321e-02, 1.198998], atol=1e-6)  # poses.txt line 2
+    pairs = tdump.frame_gap_pairs(views, range(2, 9))
+    assert (0, 1) not in pairs and (0, 2) in pairs and (2, 0) in pairs and (0, 9) not in pairs
+    recs = tdump.dump_views(views[:12], 60.0, 15, 1000, None, np.random.default_rng(0), "kitti",
+                            tdump.frame_gap_pairs(views[:12], range(3, 4)), night_fraction=0.5, night_base_seed=1)
+    assert len(recs) >= 10
+    assert np.mean([float((r["ys"] < 1e-4).mean()) for r in recs]) > 0.1

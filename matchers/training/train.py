@@ -27,7 +27,8 @@ from .losses import LOSSES
 RELEASED = {"warmup_iters": 100000, "milestones": (200000, 400000), "gamma": 0.4, "warmup_factor": 0.01,
             "total": 500000}
 CSV_FIELDS = ["iteration", "loss", "cls", "geo", "lr", "skipped", "val_mAP5", "val_mAP20", "val_precision",
-              "val_recall", "val_fscore", "elapsed_s"]
+              "val_recall", "val_fscore", "elapsed_s", "val_mAP5_ransac"]
+VAL_METRICS = ("mAP20_noransac", "mAP5_ransac")
 
 
 class Schedule:
@@ -66,19 +67,37 @@ def forward(net, name: str, batch: dict) -> dict:
     return net(batch["xs"])
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU has bf16 arithmetic units (AVX512-BF16 or AMX), where bf16 autocast can pay off."""
+    cpu = getattr(torch, "cpu", None)
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(cpu, f, lambda: False)()) for f in probes)
+
+
+def _float(out):
+    """Network outputs cast back to fp32, so that losses and eigen-solvers run in full precision."""
+    if isinstance(out, torch.Tensor):
+        return out.float() if out.is_floating_point() else out
+    if isinstance(out, dict):
+        return {k: _float(v) for k, v in out.items()}
+    if isinstance(out, (list, tuple)):
+        return type(out)(_float(v) for v in out)
+    return out
+
+
 def _to(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device) for k, v in batch.items()}
 
 
-def validate(net, name: str, pairs: list[dict], max_corr: int | None) -> dict:
-    """Released criterion: mAP without RANSAC (plus P/R/F) on the validation pairs."""
+def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bool = False) -> dict:
+    """mAP without RANSAC (the released criterion), with RANSAC when asked, and P/R/F on the validation pairs."""
     was = net.training
     net.eval()
     dev = next(net.parameters()).device
     cpu = dev.type != "cpu"
     if cpu:
         net.cpu()
-    rows = evaluate_model(net, name, pairs, ransac=False, max_corr=max_corr, rng=np.random.default_rng(0))
+    rows = evaluate_model(net, name, pairs, ransac=ransac, max_corr=max_corr, rng=np.random.default_rng(0))
     if cpu:
         net.to(dev)
     net.train(was)
@@ -116,7 +135,8 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--num-corr", type=int, default=None, help="subsample every pair to at most this many")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--amp", action="store_true", help="CUDA autocast (fp16) with a GradScaler")
+    p.add_argument("--amp", action="store_true",
+                   help="mixed precision: CUDA fp16 autocast with a GradScaler; CPU bf16 autocast (needs bf16 units)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("runs/train"))
     p.add_argument("--lr", type=float, default=1e-3)
@@ -126,6 +146,9 @@ def parse_args(argv=None):
     p.add_argument("--no-scale-schedule", action="store_true",
                    help="use the released iteration numbers (100k warm-up, 200k/400k) instead of scaling to --iters")
     p.add_argument("--val-every", type=int, default=1000)
+    p.add_argument("--val-metric", choices=VAL_METRICS, default="mAP20_noransac",
+                   help="model_best.pth criterion: mAP20 without RANSAC (released) or mAP5 with RANSAC "
+                        "(what the localization and pose tables use)")
     p.add_argument("--val-pairs", type=int, default=None, help="validate on about K pairs spread evenly over the file")
     p.add_argument("--val-num-corr", type=int, default=None, help="subsample validation pairs to this many")
     p.add_argument("--save-every", type=int, default=1000)
@@ -147,8 +170,9 @@ def train(a) -> dict:
     if a.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda was requested but no CUDA GPU is available (torch.cuda.is_available() "
                          "is False); use --device cpu")
-    if a.amp and a.device != "cuda":
-        raise SystemExit("--amp needs --device cuda")
+    if a.amp and a.device == "cpu" and not cpu_has_bf16():
+        raise SystemExit("--amp on --device cpu needs a CPU with bf16 units (AVX512-BF16 or AMX); this one has "
+                         "none, so train in fp32 (drop --amp)")
     if a.threads:
         torch.set_num_threads(a.threads)
     device = torch.device(a.device)
@@ -174,7 +198,8 @@ def train(a) -> dict:
     opt = torch.optim.Adam(net.parameters(), lr=a.lr, weight_decay=0)
     sched = Schedule(a.schedule or ("released" if a.model == "lecot" else "constant"), a.lr, a.iters,
                      scale=not a.no_scale_schedule)
-    scaler = torch.amp.GradScaler("cuda") if a.amp else None
+    scaler = torch.amp.GradScaler("cuda") if a.amp and a.device == "cuda" else None
+    cpu_amp = a.amp and a.device == "cpu"
     loss_fn = LOSSES[a.model]
     start, best, best_f = 0, -1.0, -1.0
     if a.init and a.resume:
@@ -222,17 +247,19 @@ def train(a) -> dict:
         nonlocal best, best_f
         if not val_pairs:
             return
-        m = validate(net, a.model, val_pairs, a.val_num_corr)
-        row = {"iteration": it_done, "lr": sched.lr(it_done - 1), "elapsed_s": round(time.time() - t0, 1),
+        m = validate(net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac")
+        row = {"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": it_done, "lr": sched.lr(it_done - 1), "elapsed_s": round(time.time() - t0, 1),
                "val_mAP5": m["mAP5_noransac"], "val_mAP20": m["mAP20_noransac"], "val_precision": m["precision"],
                "val_recall": m["recall"], "val_fscore": m["fscore"]}
         log.writerow(row)
         logf.flush()
-        if (m["mAP20_noransac"], m["fscore"]) > (best, best_f):
-            best, best_f = m["mAP20_noransac"], m["fscore"]
+        if (m[a.val_metric], m["fscore"]) > (best, best_f):
+            best, best_f = m[a.val_metric], m["fscore"]
             save_checkpoint(a.out / "model_best.pth", net, opt, sched, it_done, best, rng, args_rec, ckpt_extra())
         bar.write(f"[{it_done}] val mAP5 {100 * m['mAP5_noransac']:.2f} mAP20 {100 * m['mAP20_noransac']:.2f} "
-                  f"P {100 * m['precision']:.1f} R {100 * m['recall']:.1f} (best {100 * best:.2f})")
+                  f"P {100 * m['precision']:.1f} R {100 * m['recall']:.1f} "
+                  + (f"mAP5-RANSAC {100 * m['mAP5_ransac']:.2f} " if "mAP5_ransac" in m else "")
+                  + f"(best {a.val_metric} {100 * best:.2f})")
 
     stopped = False
     while it < a.iters:
@@ -256,8 +283,9 @@ def train(a) -> dict:
                 scaler.scale(loss).backward()
                 scaler.unscale_(opt)
             else:
-                out = forward(net, a.model, batch)
-                loss, parts = loss_fn(out, batch, it, a.geo_warmup)
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu_amp):
+                    out = forward(net, a.model, batch)
+                loss, parts = loss_fn(_float(out), batch, it, a.geo_warmup)
                 loss.backward()
         except (RuntimeError, torch.linalg.LinAlgError) as e:
             bar.write(f"[{it}] step skipped: {type(e).__name__}: {str(e)[:120]}")
