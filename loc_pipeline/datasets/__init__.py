@@ -37,6 +37,6 @@ def prepare(name: str, work_dir: Path, data_dir: Path | None = None, **options) 
         return middlebury.prepare(data_dir, work_dir, folds=options.get("folds", 3))
     if name == "custom":
         from . import custom
-        return custom.prepare(**options)
+        return custom.prepare(work_dir=work_dir, **options)
     from . import aachen
     return aachen.prepare(name, data_dir, work_dir, **options)

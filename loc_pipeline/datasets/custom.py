@@ -1,8 +1,10 @@
-"""Any posed image collection: ``--images DIR --reference DIR --queries FILE [--gt FILE]``.
+"""Any image collection: ``--images DIR --queries FILE [--reference DIR] [--gt FILE]``.
 
 ``--reference`` is a COLMAP model (cameras/images, points not needed) of the database images, named
-relative to ``--images``; ``--queries`` lists ``name MODEL W H params...``; ``--gt`` is in the results
-format. Optional ``--pairs-db`` / ``--pairs-loc`` replace the default pairs.
+relative to ``--images``. Without it, the database images (every image below ``--images`` that is not a
+query) are first reconstructed with ``loc_pipeline.reconstruct`` into ``OUTPUTS/derived/reference``: the
+normal case for a user with only photos. ``--queries`` lists ``name MODEL W H params...``; ``--gt`` is in
+the results format. Optional ``--pairs-db`` / ``--pairs-loc`` replace the default pairs.
 """
 from __future__ import annotations
 
@@ -16,12 +18,15 @@ from .base import AACHEN_THRESHOLDS, DatasetError, Split
 
 def prepare(images: Path | None = None, reference: Path | None = None, queries: Path | None = None,
             gt: Path | None = None, pairs_db: Path | None = None, pairs_loc: Path | None = None,
-            condition: str = "day", **_) -> list[Split]:
-    for flag, value in (("--images", images), ("--reference", reference), ("--queries", queries)):
+            condition: str = "day", work_dir: Path | None = None, config: dict | None = None, **_) -> list[Split]:
+    for flag, value in (("--images", images), ("--queries", queries)):
         if value is None:
             raise DatasetError(f"--dataset custom needs {flag}")
-        if not Path(value).exists():
+    for flag, value in (("--images", images), ("--reference", reference), ("--queries", queries)):
+        if value is not None and not Path(value).exists():
             raise DatasetError(f"{flag} {value}: not found")
+    if reference is None:
+        reference = reference_from_photos(Path(images), Path(queries), Path(work_dir or "outputs/custom"), config)
     rec = pycolmap.Reconstruction(str(reference))
     if rec.num_images() == 0:
         raise DatasetError(f"--reference {reference}: the model has no images")
@@ -31,3 +36,19 @@ def prepare(images: Path | None = None, reference: Path | None = None, queries: 
                   conditions={q: condition for q, _ in query_list},
                   gt=read_poses(gt) if gt else None, thresholds=AACHEN_THRESHOLDS,
                   pairs_db=Path(pairs_db) if pairs_db else None, pairs_loc=Path(pairs_loc) if pairs_loc else None)]
+
+
+def reference_from_photos(images: Path, queries: Path, work_dir: Path, config: dict | None) -> Path:
+    """Reconstruct the database images (all images that are not queries) into ``work_dir/reference/sfm``.
+
+    The map is built with the run's features and the default NN-ratio matcher, so that a pruner under test
+    is compared on the same map as the baseline.
+    """
+    from .. import config as config_mod, extract, reconstruct
+    query_names = {name for name, _ in read_query_list(queries)}
+    db_names = [n for n in extract.list_images(images) if n not in query_names]
+    conf = config_mod.load()
+    if config:
+        conf.update(extract=config["extract"], device=config["device"], match=config["match"])
+    manifest = reconstruct.run(images, work_dir / "reference", conf, names=db_names)
+    return Path(manifest["sfm"])

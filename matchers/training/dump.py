@@ -7,7 +7,12 @@ their optical axes differ by less than ``--max-angle`` degrees, the baseline is 
 pairs whose rendered covisible share (``scene.json``) is at least ``--min-overlap``: db-db and query-db pairs.
 
 Sources: Strecha ``.camera`` scenes, Middlebury ``*_par.txt``, synthetic towns (seeds ≥ 100; seed 0 is the demo
-scene and is refused), any images + COLMAP model (``custom``), and pure-geometry random scenes (``geometric``).
+scene and is refused), KITTI odometry excerpts (``poses.txt`` + ``calib.txt``; pairs a few frames apart), any
+images + COLMAP model (``custom``), unposed photos reconstructed here or a COLMAP model with its points (``sfm``:
+pairs by covisibility, labels from the SfM poses), and pure-geometry random scenes (``geometric``).
+
+``--night-fraction F`` replaces the second image of a share F of the pairs by its night-like version
+(``loc_pipeline.photometric.night_like``), so that real photos carry day–night appearance change.
 """
 from __future__ import annotations
 
@@ -21,6 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 from tqdm import tqdm
+
+from loc_pipeline.photometric import night_like, night_seed
 
 from .data import episym_np, write_pairs
 
@@ -87,6 +94,54 @@ def load_colmap(images_dir: Path, model_dir: Path) -> list[View]:
             continue
         views.append(_colmap_view(image.name, path, rec.cameras[image.camera_id], pose))
     return views
+
+
+def load_kitti(seq_dir: Path) -> list[View]:
+    """KITTI odometry excerpt: ``image_l/%06d.png``, ``poses.txt`` (camera-to-world 3×4 a line), ``calib.txt`` (P0)."""
+    for f in ("poses.txt", "calib.txt", "image_l"):
+        if not (seq_dir / f).exists():
+            raise SystemExit(f"{seq_dir}: no {f} (expected a KITTI excerpt: image_l/, poses.txt, calib.txt)")
+    P0 = np.array((seq_dir / "calib.txt").read_text().split("\n")[0].split(), dtype=np.float64)
+    if P0.size != 12:
+        raise SystemExit(f"{seq_dir / 'calib.txt'}: first line must hold the 12 numbers of P0")
+    K = P0.reshape(3, 4)[:, :3]
+    views = []
+    for i, line in enumerate(l for l in (seq_dir / "poses.txt").read_text().split("\n") if l.strip()):
+        T = np.array(line.split(), dtype=np.float64)
+        if T.size != 12:
+            raise SystemExit(f"{seq_dir / 'poses.txt'} line {i + 1}: expected 12 numbers, got {T.size}")
+        T = T.reshape(3, 4)
+        img = seq_dir / "image_l" / f"{i:06d}.png"
+        if img.exists():
+            R = T[:, :3].T
+            views.append(View(f"{seq_dir.name}/{img.name}", img, K.copy(), R, -R @ T[:, 3]))
+    return views
+
+
+def covisible_pairs(model_dir: Path, views: list[View], min_shared: int, max_share: float
+                    ) -> list[tuple[int, int]]:
+    """Ordered pairs of ``views`` that share at least ``min_shared`` 3D points of the COLMAP model, and at most
+    ``max_share`` of the smaller image's points (nearly identical views teach nothing about geometry)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    index = {v.name: i for i, v in enumerate(views)}
+    points_of: dict[int, set[int]] = {}
+    for image in rec.images.values():
+        if image.name in index:
+            points_of[index[image.name]] = {p.point3D_id for p in image.points2D if p.has_point3D()}
+    pairs = []
+    for i, j in itertools.permutations(sorted(points_of), 2):
+        shared = len(points_of[i] & points_of[j])
+        smaller = max(1, min(len(points_of[i]), len(points_of[j])))
+        if shared >= min_shared and shared / smaller <= max_share:
+            pairs.append((i, j))
+    return pairs
+
+
+def frame_gap_pairs(views: list[View], gaps: range) -> list[tuple[int, int]]:
+    """Ordered pairs of views whose frame numbers differ by a value in ``gaps`` (both directions)."""
+    return [(i, j) for i in range(len(views)) for j in range(len(views)) if abs(i - j) in gaps]
 
 
 def _colmap_view(name: str, path: Path, camera, cam_from_world) -> View:
@@ -219,29 +274,37 @@ def _skew(t):
 
 
 def dump_views(views: list[View], max_angle: float, min_inliers: int, num_kp: int, max_pairs: int | None,
-               rng: np.random.Generator, desc: str = "", candidates: list[tuple[int, int]] | None = None
-               ) -> list[dict]:
-    """Ordered pairs of ``views`` (all, or ``candidates``) that pass the overlap test, as OANet records."""
+               rng: np.random.Generator, desc: str = "", candidates: list[tuple[int, int]] | None = None,
+               night_fraction: float = 0.0, night_base_seed: int = 0) -> list[dict]:
+    """Ordered pairs of ``views`` (all, or ``candidates``) that pass the overlap test, as OANet records.
+
+    A share ``night_fraction`` of the pairs (drawn from ``rng``) sees the second image night-like.
+    """
     if candidates is None:
         candidates = list(itertools.permutations(range(len(views)), 2))
     cand = [(i, j) for i, j in candidates
             if axis_angle_deg(views[i], views[j]) < max_angle and relative_pose(views[i], views[j])[2] > 1e-5]
     if max_pairs is not None and len(cand) > max_pairs:
         cand = [cand[k] for k in sorted(rng.permutation(len(cand))[:max_pairs])]
-    feats: dict[int, tuple] = {}
+    night = rng.uniform(size=len(cand)) < night_fraction if night_fraction > 0 else np.zeros(len(cand), bool)
+    feats: dict[tuple[int, bool], tuple] = {}
 
-    def feat(i):
-        if i not in feats:
+    def feat(i, dark=False):
+        if (i, dark) not in feats:
             v = views[i]
             gray = v.image if v.image is not None else cv2.imread(str(v.path), cv2.IMREAD_GRAYSCALE)
+            if gray is None:
+                raise SystemExit(f"cannot read image {v.path}")
             if gray.ndim == 3:
                 gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
-            feats[i] = sift_features(gray, num_kp)
-        return feats[i]
+            if dark:
+                gray = night_like(gray, night_seed(v.name, night_base_seed))
+            feats[(i, dark)] = sift_features(gray, num_kp)
+        return feats[(i, dark)]
 
     pairs = []
-    for i, j in tqdm(cand, desc=desc or "pairs", leave=False):
-        rec = make_pair(views[i], views[j], feat(i), feat(j))
+    for (i, j), dark in zip(tqdm(cand, desc=desc or "pairs", leave=False), night):
+        rec = make_pair(views[i], views[j], feat(i), feat(j, bool(dark)))
         if rec is not None and int((rec["ys"] < 1e-4).sum()) >= min_inliers:
             pairs.append(rec)
     return pairs
@@ -309,15 +372,29 @@ def geometric_pairs(num: int, rng: np.random.Generator, n_corr: int = 2000) -> l
     return pairs
 
 
+def reconstruct_for_dump(images: Path, workdir: Path, camera: str | None) -> Path:
+    """Structure from motion of ``images`` (``loc_pipeline.reconstruct``, default config); the model's folder."""
+    from loc_pipeline import config, reconstruct
+
+    cam = reconstruct.parse_camera(camera) if camera else None
+    return Path(reconstruct.run(images, workdir, config.load(), cam)["sfm"])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--dataset", required=True, choices=["strecha", "middlebury", "synthetic", "custom", "geometric"])
+    p.add_argument("--dataset", required=True, choices=["strecha", "middlebury", "synthetic", "kitti", "custom", "sfm", "geometric"])
     p.add_argument("--data-dir", nargs="*", type=Path, default=[],
                    help="strecha: scene dirs (or their parent); middlebury: the scene dir")
     p.add_argument("--exclude", nargs="*", default=[], help="scene names to skip (e.g. castle-P19)")
     p.add_argument("--seeds", nargs="*", type=int, default=[], help="synthetic seeds (>= 100 for training)")
-    p.add_argument("--images", type=Path, help="custom: image directory")
-    p.add_argument("--model", type=Path, help="custom: COLMAP model directory")
+    p.add_argument("--images", type=Path, help="custom, sfm: image directory")
+    p.add_argument("--model", type=Path, help="custom: COLMAP model directory; sfm: an existing model (with points)")
+    p.add_argument("--camera", help="sfm: known intrinsics for the reconstruction (cameras.txt, K.txt, MODEL:params)")
+    p.add_argument("--sfm-dir", type=Path, default=None,
+                   help="sfm: keep the reconstruction here (default: a temporary folder); resumes")
+    p.add_argument("--min-covisible", type=int, default=50, help="sfm: 3D points two images must share")
+    p.add_argument("--max-covisible-share", type=float, default=0.9,
+                   help="sfm: skip near-duplicate views sharing more than this share of their points")
     p.add_argument("--num-pairs", type=int, default=1000, help="geometric: number of pairs")
     p.add_argument("--num-kp", type=int, default=2000)
     p.add_argument("--max-angle", type=float, default=60.0)
@@ -327,11 +404,19 @@ def main(argv=None) -> int:
                    help="synthetic: keep pairs whose rendered covisible share is at least this (scene.json)")
     p.add_argument("--num-queries", type=int, default=10,
                    help="synthetic: day and night query views per town, paired with the db views they overlap")
+    p.add_argument("--frame-gaps", type=int, nargs=2, default=(2, 8), metavar=("MIN", "MAX"),
+                   help="kitti: pair frames whose numbers differ by MIN..MAX (adjacent frames are near-degenerate)")
+    p.add_argument("--night-fraction", type=float, default=0.0,
+                   help="share of pairs whose second image is replaced by its night-like version")
+    p.add_argument("--night-seed", type=int, default=0, help="seed of the night-like transform")
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--workdir", type=Path, default=None, help="synthetic: keep the rendered towns here")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
+    if not 0.0 <= a.night_fraction <= 1.0:
+        p.error(f"--night-fraction {a.night_fraction}: must lie in [0, 1]")
     rng = np.random.default_rng(a.seed)
+    night = {"night_fraction": a.night_fraction, "night_base_seed": a.night_seed}
 
     pairs: list[dict] = []
     if a.dataset == "strecha":
@@ -341,12 +426,22 @@ def main(argv=None) -> int:
         for s in scenes:
             if s.name in a.exclude:
                 continue
-            got = dump_views(load_strecha(s), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, s.name)
+            got = dump_views(load_strecha(s), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, s.name, **night)
             print(f"{s.name}: {len(got)} pairs", file=sys.stderr)
             pairs += got
     elif a.dataset == "middlebury":
         for d in a.data_dir:
-            got = dump_views(load_middlebury(d), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, d.name)
+            got = dump_views(load_middlebury(d), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, d.name, **night)
+            print(f"{d.name}: {len(got)} pairs", file=sys.stderr)
+            pairs += got
+    elif a.dataset == "kitti":
+        if not a.data_dir:
+            p.error("kitti needs --data-dir with one or more excerpt folders")
+        gaps = range(a.frame_gaps[0], a.frame_gaps[1] + 1)
+        for d in a.data_dir:
+            views = load_kitti(d)
+            got = dump_views(views, a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, d.name,
+                             frame_gap_pairs(views, gaps), **night)
             print(f"{d.name}: {len(got)} pairs", file=sys.stderr)
             pairs += got
     elif a.dataset == "synthetic":
@@ -357,13 +452,22 @@ def main(argv=None) -> int:
             for s in a.seeds:
                 views, overlap = load_synthetic(s, work, a.num_queries)
                 got = dump_views(views, a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, f"seed{s}",
-                                 overlapping_pairs(views, overlap, a.min_overlap))
+                                 overlapping_pairs(views, overlap, a.min_overlap), **night)
                 print(f"seed {s}: {len(got)} pairs", file=sys.stderr)
                 pairs += got
     elif a.dataset == "custom":
         if not a.images or not a.model:
             p.error("custom needs --images and --model")
-        pairs = dump_views(load_colmap(a.images, a.model), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng)
+        pairs = dump_views(load_colmap(a.images, a.model), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng,
+                           **night)
+    elif a.dataset == "sfm":
+        if not a.images:
+            p.error("sfm needs --images (and optionally --model, an existing COLMAP model of them)")
+        with tempfile.TemporaryDirectory() as tmp:
+            model = a.model or reconstruct_for_dump(a.images, a.sfm_dir or Path(tmp), a.camera)
+            views = load_colmap(a.images, model)
+            pairs = dump_views(views, a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, a.images.name,
+                               covisible_pairs(model, views, a.min_covisible, a.max_covisible_share), **night)
     else:
         pairs = geometric_pairs(a.num_pairs, rng)
     if not pairs:
