@@ -1,15 +1,34 @@
 """LeCoT (Dai, Du, Tang): Transformer pruner, 2000 → 1000 → 500, every candidate checked against its E."""
 from __future__ import annotations
 
+import torch
+
+from .base import ConfigError
 from .nets import LeCoTNet
 from .pruner import PRUNER_CONF, PrunerMatcher
 
 
-class LeCoT(PrunerMatcher):
-    """Inlier ⇔ symmetric epipolar distance to the estimated E below ``inlier_threshold`` (official 1e-4)."""
+DECISIONS = ("residual", "logit", "residual_or_logit")
 
-    default_conf = {**PRUNER_CONF, "inlier_threshold": 1e-4}
+
+class LeCoT(PrunerMatcher):
+    """LeCoT's inlier decision, ``decision``:
+
+    - ``residual`` (the paper's rule, default): symmetric epipolar distance to the estimated E below
+      ``inlier_threshold`` (official 1e-4). A wrong E discards every candidate of the pair.
+    - ``logit``: the first block's refined logit over all N candidates above 0, independent of E.
+    - ``residual_or_logit``: either, so a pair with a wrong E keeps what the network trusts.
+
+    The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
+    """
+
+    default_conf = {**PRUNER_CONF, "inlier_threshold": 1e-4, "decision": "residual"}
     weights_name = "lecot"
+
+    def _init(self, conf):
+        if conf["decision"] not in DECISIONS:
+            raise ConfigError(f"lecot.decision must be one of {', '.join(DECISIONS)}, got {conf['decision']!r}")
+        super()._init(conf)
 
     def build_net(self, conf):
         return LeCoTNet()
@@ -20,4 +39,11 @@ class LeCoT(PrunerMatcher):
     def decide(self, out):
         thr = self.conf["inlier_threshold"]
         residuals = out["residuals"].float()
-        return residuals < thr, thr / (thr + residuals)
+        by_residual, residual_score = residuals < thr, thr / (thr + residuals)
+        if self.conf["decision"] == "residual":
+            return by_residual, residual_score
+        logits = out["logits"][1].float()
+        by_logit, logit_score = logits > 0, torch.sigmoid(logits)
+        if self.conf["decision"] == "logit":
+            return by_logit, logit_score
+        return by_residual | by_logit, torch.maximum(residual_score, logit_score)

@@ -184,3 +184,20 @@ def test_blockwise_candidates_equal_the_full_matrix():
     torch.testing.assert_close(ratio, dist[..., 0] / dist[..., 1])
     expected = torch.gather(sim.argmax(dim=1), 1, idx[..., 0]) == torch.arange(300)[None]
     assert torch.equal(mutual, expected) and mutual.any()
+
+
+def test_lecot_decisions_residual_logit_and_their_union():
+    torch.manual_seed(0)
+    data = pair_data(200, 200, seed=1)
+    kept = {}
+    for decision in ("residual", "logit", "residual_or_logit"):
+        model = matchers.get("lecot")({"weights": "random", "decision": decision}).eval()
+        torch.manual_seed(0)
+        model.net.load_state_dict(matchers.get("lecot")({"weights": "random"}).net.state_dict())
+        out = model(data)
+        kept[decision] = out["matches0"][0] > -1
+        scores = out["matching_scores0"][0]
+        assert ((scores[kept[decision]] >= 0.5) & (scores[kept[decision]] <= 1)).all()
+    assert (kept["residual_or_logit"] == (kept["residual"] | kept["logit"])).all()
+    with pytest.raises(ConfigError, match="decision"):
+        matchers.get("lecot")({"weights": "random", "decision": "vote"})
