@@ -14,7 +14,7 @@ import yaml
 import matchers
 from matchers.base import ConfigError, merge_strict
 
-from . import extract, localization, triangulate
+from . import extract, localization, retrieval, triangulate
 
 DEFAULTS: dict[str, Any] = {
     "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},
@@ -24,6 +24,7 @@ DEFAULTS: dict[str, Any] = {
     },
     "matcher": {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True},
     "match": {"batch_size": 1},
+    "retrieval": dict(retrieval.DEFAULT_CONF),
     "triangulation": dict(triangulate.DEFAULT_CONF),
     "localization": dict(localization.DEFAULT_CONF),
     "evaluation": {"thresholds": None},
@@ -32,8 +33,8 @@ DEFAULTS: dict[str, Any] = {
 }
 
 CHOICES = {
-    "pairs.db.method": ("auto", "exhaustive", "poses", "covisibility", "file"),
-    "pairs.loc.method": ("auto", "exhaustive", "file"),
+    "pairs.db.method": ("auto", "exhaustive", "poses", "covisibility", "vlad", "file"),
+    "pairs.loc.method": ("auto", "exhaustive", "vlad", "file"),
     "extract.descriptor_dtype": ("float32", "float16"),
     "extract.backend": ("opencv", "kornia"),
     "device": ("cpu", "cuda"),

@@ -16,7 +16,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import __version__, config as config_mod, datasets, evaluate, extract, localization, lock, match, pairs, triangulate
+from . import (__version__, config as config_mod, datasets, evaluate, extract, localization, lock, match, pairs,
+               retrieval, triangulate)
 from .datasets.base import Split
 from .io import atomic_write_json, atomic_write_text, config_hash, read_poses, write_query_list
 
@@ -71,7 +72,7 @@ def feature_tag(conf: dict) -> str:
     return f"feats-sift-n{e['max_keypoints']}-r{e['resize_max']}-{config_hash(e)[:8]}"
 
 
-def db_pairs(split: Split, conf: dict, out: Path) -> Path:
+def db_pairs(split: Split, conf: dict, out: Path, features: Path) -> Path:
     c = conf["pairs"]["db"]
     method = c["method"]
     if split.pairs_db is not None or method == "file":
@@ -83,13 +84,16 @@ def db_pairs(split: Split, conf: dict, out: Path) -> Path:
         method = "exhaustive" if len(split.db_names) <= EXHAUSTIVE_MAX_DB else "poses"
     if method == "exhaustive":
         return pairs.exhaustive(out / "pairs-db.txt", split.db_names)
+    if method == "vlad":
+        return retrieval.main(features, split.db_names, split.db_names, out / f"pairs-db-vlad{c['num_matched']}.txt",
+                              conf["retrieval"], c["num_matched"], out)
     if method == "covisibility":
         return pairs.from_covisibility(out / f"pairs-db-covis{c['num_matched']}.txt", split.reference_model,
                                        c["num_matched"])
     return pairs.from_poses(out / f"pairs-db-poses{c['num_matched']}.txt", split.reference_model, c["num_matched"])
 
 
-def loc_pairs(split: Split, conf: dict, out: Path) -> Path:
+def loc_pairs(split: Split, conf: dict, out: Path, features: Path) -> Path:
     c = conf["pairs"]["loc"]
     qnames = [q for q, _ in split.queries]
     source = split.pairs_loc or c["file"]
@@ -98,6 +102,9 @@ def loc_pairs(split: Split, conf: dict, out: Path) -> Path:
             raise config_mod.ConfigError("config key 'pairs.loc.method' is 'file' but 'pairs.loc.file' is not set")
         return pairs.from_file(out / f"pairs-loc-top{c['num_matched']}.txt", Path(source), qnames, c["num_matched"],
                                known=set(split.db_names) | set(qnames))
+    if c["method"] == "vlad":
+        return retrieval.main(features, split.db_names, qnames, out / f"pairs-loc-vlad{c['num_matched']}.txt",
+                              conf["retrieval"], c["num_matched"], out)
     return pairs.exhaustive(out / "pairs-loc.txt", qnames, split.db_names)
 
 
@@ -129,11 +136,11 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
         bad = set(skipped.read_text().split())
         split.db_names = [n for n in split.db_names if n not in bad]
         split.queries = [(q, c) for q, c in split.queries if q not in bad]
-    pairs_db = timed("pairs_db", db_pairs, split, conf, out)
+    pairs_db = timed("pairs_db", db_pairs, split, conf, out, features)
     intrinsics = split.intrinsics()
     matches_db = timed("match_db", match.main, conf["matcher"], pairs_db, features, out / f"matches-db-{tag}.h5",
                        overwrite, intrinsics, conf["device"], conf["match"]["batch_size"])
-    pairs_q = timed("pairs_loc", loc_pairs, split, conf, out)
+    pairs_q = timed("pairs_loc", loc_pairs, split, conf, out, features)
     entry = {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
              "pairs_loc": str(pairs_q), "matches_loc": None, "sfm": None, "image_dir": str(split.image_dir),
              "queries": str(write_query_list(out / "queries_with_intrinsics.txt", split.queries))}
