@@ -220,3 +220,15 @@ def test_kitti_loader_and_frame_gap_pairs():
                             tdump.frame_gap_pairs(views[:12], range(3, 4)), night_fraction=0.5, night_base_seed=1)
     assert len(recs) >= 10
     assert np.mean([float((r["ys"] < 1e-4).mean()) for r in recs]) > 0.1
+
+
+def test_evaluate_lecot_decisions_as_rows(tiny_dump, capsys):
+    from matchers.training import evaluate as tev
+    if not (WEIGHTS / "lecot.pth").exists():
+        pytest.skip(f"no bundled LeCoT weights in {WEIGHTS}")
+    assert tev.main(["--model", "lecot", "lecot:logit", "lecot:residual_or_logit", "--data", str(tiny_dump),
+                     "--max-pairs", "3", "--no-baselines", "--threads", "1"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| lecot")]
+    assert [r.split("|")[1].strip() for r in rows] == ["lecot", "lecot:logit", "lecot:residual_or_logit"]
+    recall = [float(r.split("|")[3]) for r in rows]
+    assert recall[2] >= max(recall[0], recall[1]) - 1e-9  # the union keeps at least what either keeps

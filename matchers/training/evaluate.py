@@ -2,7 +2,8 @@
 
 ``python -m matchers.training.evaluate --model lecot oanet cne --data castle.h5`` prints one markdown row per
 method: precision/recall/F-score against ``ys < 1e-4`` and mAP5°/mAP20° with and without RANSAC, plus the
-baselines NN + RANSAC and NN-ratio(0.8) + RANSAC in the same run.
+baselines NN + RANSAC and NN-ratio(0.8) + RANSAC in the same run. ``lecot:logit`` and ``lecot:residual_or_logit``
+evaluate LeCoT with the matcher's other inlier decisions (``matchers.lecot``); plain ``lecot`` is the paper's rule.
 """
 from __future__ import annotations
 
@@ -56,14 +57,20 @@ def load_model(name: str, weights: str | Path | None = None) -> torch.nn.Module:
 
 
 @torch.no_grad()
-def predict(net: torch.nn.Module, name: str, xs: np.ndarray) -> dict:
-    """Run one pair (N,4): inlier mask by the official rule, ê, and scores for the non-RANSAC decomposition."""
+def predict(net: torch.nn.Module, name: str, xs: np.ndarray, decision: str = "residual") -> dict:
+    """Run one pair (N,4): inlier mask by the official rule (LeCoT: or ``decision``), ê, and scores for the
+    non-RANSAC decomposition."""
     x = torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None]
     out = net(x)
     E = out["essential"][0].double().numpy()
     if name == "lecot":
         res = out["residuals"][0].double().numpy()
-        return {"mask": res < metrics.OBJ_GEOD_TH, "ransac_mask": res < min(metrics.OBJ_GEOD_TH, float(res.max())),
+        mask = res < metrics.OBJ_GEOD_TH
+        if decision != "residual":
+            by_logit = out["logits"][1][0].double().numpy() > 0
+            mask = by_logit if decision == "logit" else mask | by_logit
+            return {"mask": mask, "E": E, "scores": res, "ascending": True}
+        return {"mask": mask, "ransac_mask": res < min(metrics.OBJ_GEOD_TH, float(res.max())),
                 "E": E, "scores": res, "ascending": True}
     logit = out["logits"][-1][0].double().numpy()
     return {"mask": logit > 0, "ransac_mask": logit >= max(0.0, float(logit.min())), "E": E,
@@ -71,7 +78,7 @@ def predict(net: torch.nn.Module, name: str, xs: np.ndarray) -> dict:
 
 
 def evaluate_model(net, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
-                   rng: np.random.Generator | None = None) -> list[dict]:
+                   rng: np.random.Generator | None = None, decision: str = "residual") -> list[dict]:
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC) of one network."""
     rows = []
     for p in pairs:
@@ -80,7 +87,7 @@ def evaluate_model(net, name: str, pairs: list[dict], ransac: bool = True, max_c
         if max_corr and len(xs) > max_corr:
             sel = np.sort((rng or np.random.default_rng(0)).choice(len(xs), max_corr, replace=False))
             xs, ys = xs[sel], ys[sel]
-        pr = predict(net, name, xs)
+        pr = predict(net, name, xs, decision)
         prec, rec = metrics.precision_recall(pr["mask"], ys)
         row = {"prec": prec, "rec": rec}
         dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
@@ -123,7 +130,8 @@ def markdown_table(results: list[tuple[str, dict]], num_pairs: int) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--model", nargs="*", default=list(MODELS), help="lecot, oanet, cne (several allowed)")
+    p.add_argument("--model", nargs="*", default=list(MODELS),
+                   help="lecot, oanet, cne, lecot:logit, lecot:residual_or_logit (several allowed)")
     p.add_argument("--weights", nargs="*", default=None, help="one path per --model (default: bundled)")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--max-pairs", type=int, default=None)
@@ -170,12 +178,13 @@ def _run_job(job, spec):
     elif name == "NN-ratio(0.8) + RANSAC":
         rows = evaluate_baseline(pairs, 0.8)
     else:
+        model, _, decision = name.partition(":")
         try:
-            net = load_model(name, weights)
+            net = load_model(model, weights)
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
-        rows = evaluate_model(net, name, pairs, ransac=ransac)
+        rows = evaluate_model(net, model, pairs, ransac=ransac, decision=decision or "residual")
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
     return label, metrics.summarize(rows)
