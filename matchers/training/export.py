@@ -1,7 +1,9 @@
-"""Export a training checkpoint as a small bundled weight file: {'state_dict': fp16 tensors, 'meta': {...}}.
+"""Export a training checkpoint as a small weight file: {'state_dict': fp16 (or fp32) tensors, 'meta': {...}}.
 
 ``python -m matchers.training.export --model lecot --ckpt runs/lecot/model_best.pth --out matchers/weights/lecot.pth``.
 Casting back to float32 and calling ``load_official`` (or ``load_state_dict`` for CNe) restores the net.
+``--fp32`` keeps full precision: the weights-only file a training campaign commits to resume from
+(``train --init``) on another machine; no optimizer state.
 """
 from __future__ import annotations
 
@@ -12,13 +14,14 @@ from pathlib import Path
 import torch
 
 
-def export(ckpt_path: str | Path, out: str | Path, meta: dict | None = None) -> dict:
-    """Write the fp16 state_dict of a checkpoint (integer buffers kept as they are); returns the meta."""
+def export(ckpt_path: str | Path, out: str | Path, meta: dict | None = None, fp32: bool = False) -> dict:
+    """Write the fp16 (or fp32) state_dict of a checkpoint (integer buffers kept as they are); returns the meta."""
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     state = ck["state_dict"]
-    half = {k: (v.half() if v.is_floating_point() else v).clone() for k, v in state.items()}
+    dtype = torch.float32 if fp32 else torch.float16
+    half = {k: (v.to(dtype) if v.is_floating_point() else v).clone() for k, v in state.items()}
     info = {"iteration": int(ck.get("iteration", ck.get("epoch", 0))), "best_acc": float(ck.get("best_acc", -1)),
-            "dtype": "float16", "train_args": ck.get("args", {})}
+            "dtype": str(dtype).removeprefix("torch."), "train_args": ck.get("args", {})}
     info.update(meta or {})
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -32,8 +35,9 @@ def main(argv=None) -> int:
     p.add_argument("--ckpt", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--meta", type=str, default="{}", help="extra JSON merged into meta")
+    p.add_argument("--fp32", action="store_true", help="keep float32 (a campaign's resumable weights)")
     a = p.parse_args(argv)
-    info = export(a.ckpt, a.out, {"model": a.model, **json.loads(a.meta)})
+    info = export(a.ckpt, a.out, {"model": a.model, **json.loads(a.meta)}, fp32=a.fp32)
     print(json.dumps({k: v for k, v in info.items() if k != "train_args"}))
     return 0
 
