@@ -323,7 +323,8 @@ def flip_margin(one: dict, many: dict, scores_one: dict, scores_many: dict) -> f
             continue
         differ = m1 != m2
         if differ.any():
-            s1, s2 = scores_one[k.replace("matches0", "matching_scores0")], scores_many[k.replace("matches0", "matching_scores0")]
+            key = k.replace("matches0", "matching_scores0")
+            s1, s2 = scores_one[key], scores_many[key]
             kept = np.where(m1[differ] > -1, s1[differ], s2[differ])
             worst = max(worst, float(np.abs(kept - 0.5).max()))
     return worst

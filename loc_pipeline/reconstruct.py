@@ -84,7 +84,8 @@ def parse_camera(spec: str) -> Camera:
         raise ValueError(f"--camera {path}: no camera line ('ID MODEL WIDTH HEIGHT params...') found")
     model, sep, params = spec.partition(":")
     if not sep:
-        raise ValueError(f"--camera {spec!r}: not a file, and not 'MODEL:p1,p2,...' (e.g. SIMPLE_RADIAL:1000,600,450,0)")
+        raise ValueError(f"--camera {spec!r}: not a file, and not 'MODEL:p1,p2,...' "
+                         "(e.g. SIMPLE_RADIAL:1000,600,450,0)")
     values = [float(p) for p in params.split(",") if p.strip()]
     _check_model(model, len(values), "--camera")
     return Camera(model, values)
@@ -216,8 +217,8 @@ def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None
         return result
 
     extract_conf = {k: v for k, v in conf["extract"].items() if k != "backend"}
-    features = timed("extract", extract.main, extract_conf, image_dir, outputs / f"features-{config_hash(extract_conf)[:8]}.h5",
-                     names, overwrite)
+    features = timed("extract", extract.main, extract_conf, image_dir,
+                     outputs / f"features-{config_hash(extract_conf)[:8]}.h5", names, overwrite)
     pairs_path = timed("pairs", make_pairs, names, outputs / "pairs-sfm.txt", pairs_method, overlap, pairs_file)
     tag = f"{conf['matcher']['name']}-{config_hash(conf['matcher'])[:8]}"
     matches = timed("match", match.main, conf["matcher"], pairs_path, features, outputs / f"matches-sfm-{tag}.h5",
@@ -296,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--images", type=Path, required=True, help="folder of the photos (searched recursively)")
     p.add_argument("--outputs", type=Path, required=True, help="output folder (model in OUTPUTS/sfm)")
-    p.add_argument("--camera", help="known intrinsics: cameras.txt, K.txt or MODEL:p1,p2,... (default: EXIF or a guess)")
+    p.add_argument("--camera",
+                   help="known intrinsics: cameras.txt, K.txt or MODEL:p1,p2,... (default: EXIF or a guess)")
     p.add_argument("--refine-intrinsics", action="store_true", help="let bundle adjustment refine --camera")
     p.add_argument("--config", type=Path, help="YAML config (its extract, matcher and match sections are used)")
     p.add_argument("--matcher", help="matcher name (default: the config's, nearest_neighbor with ratio 0.8, mutual)")
@@ -306,7 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlap", type=int, default=10, help="sequential pairs: successors per image")
     p.add_argument("--pairs-file", type=Path, help="pairs to match (hloc format), instead of --pairs")
     p.add_argument("--min-registered", type=float, default=DEFAULT_MIN_REGISTERED,
-                   help=f"refuse a model holding fewer than this share of the images (default {DEFAULT_MIN_REGISTERED})")
+                   help="refuse a model holding fewer than this share of the images "
+                        f"(default {DEFAULT_MIN_REGISTERED})")
     p.add_argument("--overwrite", action="store_true", help="recompute every step")
     p.add_argument("-v", "--verbose", action="store_true")
     return p

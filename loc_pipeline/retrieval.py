@@ -82,7 +82,8 @@ def vlad(desc: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     return v / v.norm().clamp(min=1e-12)
 
 
-def vocabulary(features: Path, db_names: Sequence[str], conf: dict, path: Path, overwrite: bool = False) -> torch.Tensor:
+def vocabulary(features: Path, db_names: Sequence[str], conf: dict, path: Path,
+               overwrite: bool = False) -> torch.Tensor:
     """The k-means vocabulary of the database, cached in ``path`` (refused if made with another config)."""
     tag = config_hash({"vocab": {k: conf[k] for k in ("vocabulary_size", "descriptors_per_image",
                                                       "kmeans_iterations", "seed")}, "db": sorted(db_names)})

@@ -16,8 +16,8 @@ BOUNDARY = 0.5
 # outputs differently (1 ulp); OANet and LeCoT then fit E by an eigen-solve, which amplifies that, and the
 # residuals to E feed the decision: scores differed by up to 1.7e-2 (OANet), 6e-3 (LeCoT), 1e-6 (CNe) on an Intel
 # Xeon with 2 threads (random and bundled weights, AVX-512 and ATen's default kernels).
-# A decision may flip only where its score is within this tolerance of 0.5; test_nets.test_batched_equals_single checks in
-# float64 that the batched path computes the same thing.
+# A decision may flip only where its score is within this tolerance of 0.5; test_nets.test_batched_equals_single
+# checks in float64 that the batched path computes the same thing.
 SCORE_TOL = {"lecot": 1e-2, "oanet": 4e-2, "cne": 1e-4}
 
 

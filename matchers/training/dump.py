@@ -382,7 +382,8 @@ def reconstruct_for_dump(images: Path, workdir: Path, camera: str | None) -> Pat
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--dataset", required=True, choices=["strecha", "middlebury", "synthetic", "kitti", "custom", "sfm", "geometric"])
+    p.add_argument("--dataset", required=True,
+                   choices=["strecha", "middlebury", "synthetic", "kitti", "custom", "sfm", "geometric"])
     p.add_argument("--data-dir", nargs="*", type=Path, default=[],
                    help="strecha: scene dirs (or their parent); middlebury: the scene dir")
     p.add_argument("--exclude", nargs="*", default=[], help="scene names to skip (e.g. castle-P19)")
@@ -426,12 +427,14 @@ def main(argv=None) -> int:
         for s in scenes:
             if s.name in a.exclude:
                 continue
-            got = dump_views(load_strecha(s), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, s.name, **night)
+            got = dump_views(load_strecha(s), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, s.name,
+                             **night)
             print(f"{s.name}: {len(got)} pairs", file=sys.stderr)
             pairs += got
     elif a.dataset == "middlebury":
         for d in a.data_dir:
-            got = dump_views(load_middlebury(d), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, d.name, **night)
+            got = dump_views(load_middlebury(d), a.max_angle, a.min_inliers, a.num_kp, a.max_pairs, rng, d.name,
+                             **night)
             print(f"{d.name}: {len(got)} pairs", file=sys.stderr)
             pairs += got
     elif a.dataset == "kitti":

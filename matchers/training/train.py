@@ -248,7 +248,8 @@ def train(a) -> dict:
         if not val_pairs:
             return
         m = validate(net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac")
-        row = {"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": it_done, "lr": sched.lr(it_done - 1), "elapsed_s": round(time.time() - t0, 1),
+        row = {"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": it_done, "lr": sched.lr(it_done - 1),
+               "elapsed_s": round(time.time() - t0, 1),
                "val_mAP5": m["mAP5_noransac"], "val_mAP20": m["mAP20_noransac"], "val_precision": m["precision"],
                "val_recall": m["recall"], "val_fscore": m["fscore"]}
         log.writerow(row)
