@@ -18,6 +18,7 @@ matcher:
   weights: bundled          # or an official model_best.pth
   ratio_threshold: null     # plain 1-NN candidates, as in the paper
   do_mutual_check: false
+  decision: residual        # the paper's rule; measured best for localization (docs/results.md); or logit, residual_or_logit
   inlier_threshold: 1.0e-4  # episym to the estimated E
   ransac: null
 triangulation:
