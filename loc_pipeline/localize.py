@@ -191,6 +191,7 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
     """The whole job on the output folder ``out``, which this process holds (``lock.hold``)."""
     options = {"seed": args.seed, "folds": args.folds, "images": args.images, "reference": args.reference,
                "config": conf,
+               "features": out / f"{feature_tag(conf)}.h5" if conf["extract"]["backend"] == "opencv" else None,
                "queries": args.queries, "gt": args.gt, "pairs_db": args.pairs_db,
                "pairs_loc": args.pairs_loc or conf["pairs"]["loc"]["file"]}
     start = time.perf_counter()

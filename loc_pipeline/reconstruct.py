@@ -199,8 +199,11 @@ def _names(rec: pycolmap.Reconstruction, limit: int = 6) -> str:
 def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None, names: list[str] | None = None,
         pairs_method: str = "exhaustive", overlap: int = 10, pairs_file: Path | None = None,
         min_registered: float = DEFAULT_MIN_REGISTERED, refine_intrinsics: bool = False, overwrite: bool = False,
-        num_threads: int = -1) -> dict:
-    """Reconstruct ``names`` (default: every image below ``image_dir``) into ``outputs/sfm``; returns the manifest."""
+        num_threads: int = -1, features: Path | None = None) -> dict:
+    """Reconstruct ``names`` (default: every image below ``image_dir``) into ``outputs/sfm``; returns the manifest.
+
+    ``features``: an existing or shared features file to extract into (default ``outputs/features-<hash>.h5``).
+    """
     image_dir, outputs = Path(image_dir), Path(outputs)
     if not image_dir.is_dir():
         raise FileNotFoundError(f"--images {image_dir}: not a folder")
@@ -218,7 +221,7 @@ def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None
 
     extract_conf = {k: v for k, v in conf["extract"].items() if k != "backend"}
     features = timed("extract", extract.main, extract_conf, image_dir,
-                     outputs / f"features-{config_hash(extract_conf)[:8]}.h5", names, overwrite)
+                     features or outputs / f"features-{config_hash(extract_conf)[:8]}.h5", names, overwrite)
     pairs_path = timed("pairs", make_pairs, names, outputs / "pairs-sfm.txt", pairs_method, overlap, pairs_file)
     tag = f"{conf['matcher']['name']}-{config_hash(conf['matcher'])[:8]}"
     matches = timed("match", match.main, conf["matcher"], pairs_path, features, outputs / f"matches-sfm-{tag}.h5",

@@ -18,7 +18,8 @@ from .base import AACHEN_THRESHOLDS, DatasetError, Split
 
 def prepare(images: Path | None = None, reference: Path | None = None, queries: Path | None = None,
             gt: Path | None = None, pairs_db: Path | None = None, pairs_loc: Path | None = None,
-            condition: str = "day", work_dir: Path | None = None, config: dict | None = None, **_) -> list[Split]:
+            condition: str = "day", work_dir: Path | None = None, config: dict | None = None,
+            features: Path | None = None, **_) -> list[Split]:
     for flag, value in (("--images", images), ("--queries", queries)):
         if value is None:
             raise DatasetError(f"--dataset custom needs {flag}")
@@ -26,7 +27,8 @@ def prepare(images: Path | None = None, reference: Path | None = None, queries: 
         if value is not None and not Path(value).exists():
             raise DatasetError(f"{flag} {value}: not found")
     if reference is None:
-        reference = reference_from_photos(Path(images), Path(queries), Path(work_dir or "outputs/custom"), config)
+        reference = reference_from_photos(Path(images), Path(queries), Path(work_dir or "outputs/custom"), config,
+                                          features)
     rec = pycolmap.Reconstruction(str(reference))
     if rec.num_images() == 0:
         raise DatasetError(f"--reference {reference}: the model has no images")
@@ -38,11 +40,13 @@ def prepare(images: Path | None = None, reference: Path | None = None, queries: 
                   pairs_db=Path(pairs_db) if pairs_db else None, pairs_loc=Path(pairs_loc) if pairs_loc else None)]
 
 
-def reference_from_photos(images: Path, queries: Path, work_dir: Path, config: dict | None) -> Path:
+def reference_from_photos(images: Path, queries: Path, work_dir: Path, config: dict | None,
+                          features: Path | None = None) -> Path:
     """Reconstruct the database images (all images that are not queries) into ``work_dir/reference/sfm``.
 
-    The map is built with the run's features and the default NN-ratio matcher, so that a pruner under test
-    is compared on the same map as the baseline.
+    The map is built with the run's features (extracted into ``features``, the run's own file, when given, so
+    that localization does not extract them again) and the default NN-ratio matcher, so that a pruner under
+    test is compared on the same map as the baseline.
     """
     from .. import config as config_mod, extract, reconstruct
     query_names = {name for name, _ in read_query_list(queries)}
@@ -50,5 +54,5 @@ def reference_from_photos(images: Path, queries: Path, work_dir: Path, config: d
     conf = config_mod.load()
     if config:
         conf.update(extract=config["extract"], device=config["device"], match=config["match"])
-    manifest = reconstruct.run(images, work_dir / "reference", conf, names=db_names)
+    manifest = reconstruct.run(images, work_dir / "reference", conf, names=db_names, features=features)
     return Path(manifest["sfm"])
