@@ -518,6 +518,9 @@ def parse_args(argv):
 def main(argv: list[str] | None = None) -> int:
     """Run every benchmark; write ``bench.json`` and ``bench.md`` to ``--out`` and append the markdown to docs."""
     argv = sys.argv[1:] if argv is None else list(argv)
+    if "--scale" in argv:
+        from . import bench_scale
+        return bench_scale.main([a for a in argv if a != "--scale"])
     args = parse_args(argv)
     try:
         device = check_device(args.device)

@@ -14,7 +14,7 @@ import yaml
 import matchers
 from matchers.base import ConfigError, merge_strict
 
-from . import extract, localization, retrieval, triangulate
+from . import executor, extract, localization, retrieval, triangulate
 
 DEFAULTS: dict[str, Any] = {
     "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},
@@ -24,6 +24,7 @@ DEFAULTS: dict[str, Any] = {
     },
     "matcher": {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True},
     "match": {"batch_size": 1},
+    "executor": dict(executor.DEFAULT_CONF),
     "retrieval": dict(retrieval.DEFAULT_CONF),
     "triangulation": dict(triangulate.DEFAULT_CONF),
     "localization": dict(localization.DEFAULT_CONF),
@@ -38,11 +39,13 @@ CHOICES = {
     "extract.descriptor_dtype": ("float32", "float16"),
     "extract.backend": ("opencv", "kornia"),
     "device": ("cpu", "cuda"),
+    "executor.name": ("local", "ray"),
 }
 POSITIVE = {"extract.max_keypoints", "extract.resize_max", "extract.contrast_threshold", "extract.edge_threshold",
             "extract.n_octave_layers", "pairs.db.num_matched", "pairs.loc.num_matched",
             "triangulation.max_epipolar_error", "triangulation.min_inliers", "localization.ransac_max_error",
-            "localization.max_num_trials", "match.batch_size"}
+            "localization.max_num_trials", "match.batch_size",
+            "executor.chunk_images", "executor.chunk_pairs", "executor.num_cpus"}
 
 
 def parse_value(text: str) -> Any:

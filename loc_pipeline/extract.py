@@ -129,11 +129,13 @@ def extract_image(path: Path, conf: dict, detect: Callable[[np.ndarray], dict] |
 
 def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[str] | None = None,
          overwrite: bool = False, skip_unreadable: bool = False,
-         detector: Callable[[dict], Callable[[np.ndarray], dict]] | None = None, backend: str = "opencv") -> Path:
+         detector: Callable[[dict], Callable[[np.ndarray], dict]] | None = None, backend: str = "opencv",
+         executor: dict | None = None) -> Path:
     """Extract features of ``image_list`` (default: all images) into ``feature_path``; resumes.
 
     ``detector(conf)`` builds another backend's detection function (see extract_kornia); ``backend`` names
-    it in the summary and the file's provenance.
+    it in the summary and the file's provenance. ``executor`` (the config's ``executor`` section) with
+    ``name: ray`` runs chunks of images as Ray tasks (see executor.py); the file is the same.
     """
     conf = {**DEFAULT_CONF, **conf}
     image_dir = Path(image_dir)
@@ -145,28 +147,22 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
         provenance["extract"] = {**conf, "backend": backend}
     writer = H5Writer(feature_path, provenance, "features", overwrite=overwrite)
     todo = [n for n in dict.fromkeys(names) if n not in writer.done]
-    detect = detector(conf) if detector is not None and todo else None
-    skipped: list[str] = []
-    empty = 0
     label = "extract" if backend == "opencv" else f"extract ({backend})"
-    estimate = RateEstimate(label, len(todo), "img")
-    try:
-        for name in tqdm(todo, desc=label, unit="img", disable=not todo):
-            estimate.tick()
-            try:
-                feats = extract_image(image_dir / name, conf, detect)
-            except ImageError as err:
-                if not skip_unreadable:
-                    raise
-                logger.warning("skipping unreadable image: %s", err)
-                skipped.append(name)
-                continue
-            empty += len(feats["keypoints"]) == 0
-            writer.add(name, feats, {"keypoints": {"uncertainty": 1.0}})
-            faults.checkpoint("extract", writer.added)
-    finally:
-        writer.flush()
-    writer.finalize()
+    if executor is not None and executor["name"] == "ray" and todo:
+        from . import executor as executor_mod
+        results = executor_mod.map_chunks(
+            executor_mod.extract_chunk, todo, executor["chunk_images"], writer, executor, label, "img",
+            image_dir=image_dir, conf=conf, provenance=provenance, skip_unreadable=skip_unreadable,
+            detector=detector)
+        skipped = [n for r in results for n in r["skipped"]]
+        empty = sum(r["empty"] for r in results)
+    else:
+        try:
+            skipped, empty = extract_into(writer, todo, image_dir, conf, skip_unreadable,
+                                          detector(conf) if detector is not None and todo else None, label)
+        finally:
+            writer.flush()
+        writer.finalize()
     logger.info("%s: %d images (%d new, %d already done, %d skipped unreadable, %d without keypoints) -> %s",
                 label, len(names), len(todo) - len(skipped), len(names) - len(todo), len(skipped), empty, feature_path)
     skipped_file = Path(feature_path).with_name(Path(feature_path).stem + "_skipped.txt")
@@ -175,6 +171,30 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
     elif todo:
         skipped_file.unlink(missing_ok=True)
     return Path(feature_path)
+
+
+def extract_into(writer: H5Writer, todo: Sequence[str], image_dir: Path, conf: dict, skip_unreadable: bool,
+                 detect: Callable[[np.ndarray], dict] | None, label: str = "extract",
+                 progress: bool = True) -> tuple[list[str], int]:
+    """Features of each image of ``todo`` added to ``writer``; returns (skipped unreadable names, #empty)."""
+    skipped: list[str] = []
+    empty = 0
+    estimate = RateEstimate(label, len(todo), "img") if progress else None
+    for name in tqdm(todo, desc=label, unit="img", disable=not todo or not progress):
+        if estimate:
+            estimate.tick()
+        try:
+            feats = extract_image(image_dir / name, conf, detect)
+        except ImageError as err:
+            if not skip_unreadable:
+                raise
+            logger.warning("skipping unreadable image: %s", err)
+            skipped.append(name)
+            continue
+        empty += len(feats["keypoints"]) == 0
+        writer.add(name, feats, {"keypoints": {"uncertainty": 1.0}})
+        faults.checkpoint("extract", writer.added)
+    return skipped, empty
 
 
 def _cli() -> None:

@@ -9,6 +9,8 @@ six-sigma LAF scale / 3); ``oris`` in degrees as OpenCV's angle (kornia's LAF an
 """
 from __future__ import annotations
 
+import functools
+
 from pathlib import Path
 from typing import Sequence
 
@@ -60,11 +62,16 @@ class KorniaSIFT:
 
 
 def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[str] | None = None,
-         overwrite: bool = False, skip_unreadable: bool = False, device: str | None = None) -> Path:
+         overwrite: bool = False, skip_unreadable: bool = False, device: str | None = None,
+         executor: dict | None = None) -> Path:
     """``extract.main`` with kornia's SIFT: same resizing, resuming, layout and error handling.
 
     ``device``: "cuda", "cpu" or None (CUDA when available). OpenCV-only keys of ``conf``
     (contrast/edge thresholds, octave layers) do not apply to kornia's detector.
     """
     return extract.main(conf, image_dir, feature_path, image_list, overwrite, skip_unreadable,
-                        detector=lambda c: KorniaSIFT(c, resolve_device(device)), backend=BACKEND)
+                        detector=functools.partial(_detector, device=device), backend=BACKEND, executor=executor)
+
+
+def _detector(conf: dict, device: str | None) -> KorniaSIFT:
+    return KorniaSIFT(conf, resolve_device(device))

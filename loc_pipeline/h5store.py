@@ -26,8 +26,11 @@ class H5Writer:
     """Resumable writer for one h5 output made with one ``config`` (stored as provenance attributes)."""
 
     def __init__(self, path: Path, config: dict, what: str, overwrite: bool = False,
-                 flush_items: int | None = None, flush_seconds: float = 30.0):
+                 flush_items: int | None = None, flush_seconds: float = 30.0, part_prefix: str = ""):
+        """``part_prefix`` names this writer's parts ``part-PREFIX-NNNNNN.h5``: writers in several processes
+        (the Ray executor's tasks) then add parts to one output without taking each other's names."""
         self.path = Path(path)
+        self.part_prefix = f"{part_prefix}-" if part_prefix else ""
         self.parts_dir = self.path.with_name(self.path.name + ".parts")
         self.config = config
         self.what = what
@@ -73,10 +76,10 @@ class H5Writer:
             return
         self.parts_dir.mkdir(parents=True, exist_ok=True)
         index = len(self._parts())
-        final = self.parts_dir / f"part-{index:06d}.h5"
+        final = self.parts_dir / f"part-{self.part_prefix}{index:06d}.h5"
         while final.exists():
             index += 1
-            final = self.parts_dir / f"part-{index:06d}.h5"
+            final = self.parts_dir / f"part-{self.part_prefix}{index:06d}.h5"
         tmp = final.with_suffix(".h5.partial")
         with h5py.File(tmp, "w", libver="latest") as f:
             self._write_attrs(f)

@@ -70,6 +70,28 @@ def list_h5_names(path: Path) -> list[str]:
     return sorted(names)
 
 
+def h5_differences(path_a: Path, path_b: Path, limit: int = 10) -> list[str]:
+    """How two features or matches files differ (datasets, their values, dtypes and attributes), at most
+    ``limit`` lines; empty when they hold the same data (the order items were written in does not count)."""
+    def contents(path):
+        items = {}
+        with open_h5(path) as f:
+            f.visititems(lambda key, obj: items.__setitem__(key, (obj[()], dict(obj.attrs)))
+                         if isinstance(obj, h5py.Dataset) else None)
+        return items
+    a, b = contents(path_a), contents(path_b)
+    out = [f"{key}: only in {path_a}" for key in sorted(set(a) - set(b))]
+    out += [f"{key}: only in {path_b}" for key in sorted(set(b) - set(a))]
+    for key in sorted(set(a) & set(b)):
+        (va, attrs_a), (vb, attrs_b) = a[key], b[key]
+        if va.dtype != vb.dtype or va.shape != vb.shape or not np.array_equal(va, vb):
+            out.append(f"{key}: values differ ({va.dtype}{va.shape} vs {vb.dtype}{vb.shape})")
+        elif {k: np.asarray(v).tolist() for k, v in attrs_a.items()} != {k: np.asarray(v).tolist()
+                                                                          for k, v in attrs_b.items()}:
+            out.append(f"{key}: attributes differ ({attrs_a} vs {attrs_b})")
+    return out[:limit]
+
+
 def read_features(path: Path, name: str, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
     """All datasets (or ``keys``) of image ``name`` in a features file."""
     with open_h5(path) as f:

@@ -2,7 +2,7 @@
 triangulation → localization → evaluation, printing the accuracy table (conditions × thresholds).
 
 Writes ``OUTPUTS/results.txt`` (hloc format) and ``OUTPUTS/manifest.json`` (paths of every stage's output,
-resolved config, versions, stage timings, evaluation). Every stage resumes; ``--overwrite`` recomputes.
+resolved config, versions, stage timings and peak memory, evaluation). Every stage resumes; ``--overwrite`` recomputes.
 """
 from __future__ import annotations
 
@@ -16,9 +16,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import (__version__, config as config_mod, datasets, evaluate, extract, localization, lock, match, pairs,
-               retrieval, triangulate)
+from . import (__version__, config as config_mod, datasets, evaluate, executor, extract, localization, lock, match,
+               pairs, retrieval, triangulate)
 from .datasets.base import Split
+from .progress import PeakMemory
 from .io import atomic_write_json, atomic_write_text, config_hash, read_poses, write_query_list
 
 logger = logging.getLogger("loc_pipeline")
@@ -50,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs-loc", type=Path, help="pairs / retrieval file for the queries")
     p.add_argument("--submission", type=Path,
                    help="also write a benchmark submission (visuallocalization.net format, every query once)")
+    executor.add_arguments(p)
     p.add_argument("--plots", action="store_true", help="write the standard figures as PNG next to the results")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -109,7 +111,7 @@ def loc_pairs(split: Split, conf: dict, out: Path, features: Path) -> Path:
 
 
 def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, skip_unreadable: bool,
-              timings: dict) -> dict:
+              timings: dict, memory: dict | None = None) -> dict:
     """All stages of one split; returns its manifest entries."""
     out.mkdir(parents=True, exist_ok=True)
     scene = split.extra.get("scene", split.name.split("/")[0])
@@ -117,9 +119,13 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
     tag = matcher_tag(conf)
 
     def timed(stage, fn, *args, **kwargs):
+        key = f"{split.name}/{stage}" if split.name else stage
         start = time.perf_counter()
-        result = fn(*args, **kwargs)
-        timings[f"{split.name}/{stage}" if split.name else stage] = round(time.perf_counter() - start, 3)
+        with PeakMemory() as peak:
+            result = fn(*args, **kwargs)
+        timings[key] = round(time.perf_counter() - start, 3)
+        if memory is not None and peak.peak_mib is not None:
+            memory[key] = round(peak.peak_mib, 1)
         return result
 
     names = split.db_names + [q for q, _ in split.queries]
@@ -127,9 +133,10 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
     if extract_conf.pop("backend") == "kornia":
         from . import extract_kornia
         timed("extract", extract_kornia.main, extract_conf, split.image_dir, features, names, overwrite,
-              skip_unreadable, conf["device"])
+              skip_unreadable, conf["device"], executor=conf["executor"])
     else:
-        timed("extract", extract.main, extract_conf, split.image_dir, features, names, overwrite, skip_unreadable)
+        timed("extract", extract.main, extract_conf, split.image_dir, features, names, overwrite, skip_unreadable,
+              executor=conf["executor"])
     skipped = features.with_name(features.stem + "_skipped.txt")
     bad: set[str] = set()
     if skipped.exists() and skip_unreadable:
@@ -139,7 +146,7 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
     pairs_db = timed("pairs_db", db_pairs, split, conf, out, features)
     intrinsics = split.intrinsics()
     matches_db = timed("match_db", match.main, conf["matcher"], pairs_db, features, out / f"matches-db-{tag}.h5",
-                       overwrite, intrinsics, conf["device"], conf["match"]["batch_size"])
+                       overwrite, intrinsics, conf["device"], conf["match"]["batch_size"], conf["executor"])
     pairs_q = timed("pairs_loc", loc_pairs, split, conf, out, features)
     entry = {"features": str(features), "pairs_db": str(pairs_db), "matches_db": str(matches_db),
              "pairs_loc": str(pairs_q), "matches_loc": None, "sfm": None, "image_dir": str(split.image_dir),
@@ -153,7 +160,7 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
         return {**entry, "results": str(results), "log": str(localization.log_path(results)), "warning": str(err)}
     matches_loc = timed("match_loc", match.main, conf["matcher"], pairs_q, features,
                         out / f"matches-loc-{tag}.h5", overwrite, intrinsics, conf["device"],
-                        conf["match"]["batch_size"])
+                        conf["match"]["batch_size"], conf["executor"])
     results = timed("localize", localization.main, sfm, split.queries, pairs_q, features, matches_loc,
                     out / "results.txt", conf["localization"], overwrite)
     entry.update(matches_loc=str(matches_loc), sfm=str(sfm), results=str(results),
@@ -180,10 +187,11 @@ def versions() -> dict:
 
 def run(args: argparse.Namespace) -> dict:
     conf = config_mod.load(args.config, args.overrides, args.matcher)
+    executor.apply_arguments(conf, args)
     dataset = args.dataset or conf.get("dataset") or "synthetic"
     check_device(conf["device"])
     out = Path(args.outputs or Path("outputs") / dataset / conf["matcher"]["name"])
-    with lock.hold(out):
+    with lock.hold(out), executor.session(conf["executor"]):
         return run_locked(args, conf, dataset, out)
 
 
@@ -197,6 +205,7 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
     start = time.perf_counter()
     splits = datasets.prepare(dataset, out / "derived", args.data_dir, **options)
     timings = {"prepare_dataset": round(time.perf_counter() - start, 3)}
+    memory: dict[str, float] = {}
     entries, evaluations, tables = {}, {}, []
     all_errors, all_conditions = {}, {}
     for split in splits:
@@ -208,7 +217,8 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
             split.gt = read_poses(args.gt)
         thr = evaluate.resolve_thresholds(conf["evaluation"]["thresholds"], split.thresholds)
         split_out = out if len(splits) == 1 else out / split.name
-        entries[split.name] = run_split(split, conf, split_out, out, args.overwrite, args.skip_unreadable, timings)
+        entries[split.name] = run_split(split, conf, split_out, out, args.overwrite, args.skip_unreadable, timings,
+                                        memory)
         if args.submission:
             from .submission import write_submission
             target = args.submission if len(splits) == 1 else args.submission.with_name(
@@ -227,6 +237,7 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
             if len(splits) > 1:
                 tables.append(evaluate.format_table(ev["summary"], thr, split.name))
     manifest = {"dataset": dataset, "config": conf, "versions": versions(), "timings_s": timings,
+                "peak_rss_mib": memory,
                 "config_hash": config_hash(conf),
                 "command": " ".join(sys.argv)}
     if len(splits) == 1:

@@ -128,51 +128,71 @@ def check_names(pairs: list[tuple[str, str]], feature_names: set[str], pairs_pat
 
 
 def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overwrite: bool = False,
-         intrinsics: dict[str, np.ndarray] | None = None, device: str = "cpu", batch_size: int = 1) -> Path:
+         intrinsics: dict[str, np.ndarray] | None = None, device: str = "cpu", batch_size: int = 1,
+         executor: dict | None = None) -> Path:
     """Match every pair of ``pairs_path`` with the matcher ``conf`` (``{'name': ..., **params}``).
 
     ``batch_size`` > 1 runs up to that many pairs of equal input shapes per forward (see the module doc).
+    ``executor`` (the config's ``executor`` section) with ``name: ray`` runs chunks of pairs as Ray tasks
+    (see executor.py); the file is the same.
     """
     conf = dict(conf)
     name = conf.pop("name")
-    model = matchers.get(name)(conf).eval().to(device)
+    model = matchers.get(name)(conf).eval()
     pairs = unique_pairs(read_pairs(pairs_path))
     if not pairs:
         raise PairsError(f"{pairs_path}: no pairs to match (empty file?)")
     check_names(pairs, set(list_h5_names(features)), Path(pairs_path), Path(features))
     writer = H5Writer(matches_path, {"matcher": {"name": name, **model.conf}}, "matches", overwrite=overwrite)
     todo = [p for p in pairs if not stored_pair_keys(writer.done, *p)]
-    cache = FeatureCache(features)
     n_matches = 0
-    try:
-        if batch_size > 1:
-            n_matches = _match_batched(model, todo, cache, writer, intrinsics, device, batch_size, name)
-        else:
-            estimate = RateEstimate(f"match ({name})", len(todo), "pairs")
-            for a, b in tqdm(todo, desc=f"match ({name})", unit="pair", disable=not todo):
-                estimate.tick()
-                K0 = intrinsics.get(a) if intrinsics else None
-                K1 = intrinsics.get(b) if intrinsics else None
-                data = pair_inputs(cache(a), cache(b), K0, K1)
-                data = {k: (v.to(device) if not k.startswith("image") else v) for k, v in data.items()}
-                with torch.no_grad():
-                    pred = model(data)
-                m0 = pred["matches0"][0].cpu().numpy().astype(np.int32)
-                s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
-                n_matches += int((m0 > -1).sum())
-                writer.add(names_to_pair(a, b), {"matches0": m0, "matching_scores0": s0})
-                faults.checkpoint("match", writer.added)
-    finally:
-        writer.flush()
-        cache.close()
-    writer.finalize()
+    if executor is not None and executor["name"] == "ray" and todo:
+        from . import executor as executor_mod
+        results = executor_mod.map_chunks(
+            executor_mod.match_chunk, todo, executor["chunk_pairs"], writer, executor, f"match ({name})", "pair",
+            conf={"name": name, **conf}, features=Path(features), intrinsics=intrinsics, device=device,
+            batch_size=batch_size)
+        n_matches = sum(results)
+    else:
+        model = model.to(device)
+        cache = FeatureCache(features)
+        try:
+            n_matches = match_into(writer, model, todo, cache, intrinsics, device, batch_size, name)
+        finally:
+            writer.flush()
+            cache.close()
+        writer.finalize()
     logger.info("match (%s): %d pairs (%d new, %d already done), %.1f matches per new pair -> %s", name,
                 len(pairs), len(todo), len(pairs) - len(todo), n_matches / max(len(todo), 1), matches_path)
     return Path(matches_path)
 
 
+def match_into(writer: H5Writer, model, todo: list[tuple[str, str]], cache: FeatureCache, intrinsics: dict | None,
+               device: str, batch_size: int, name: str, progress: bool = True) -> int:
+    """Matches of each pair of ``todo`` added to ``writer``; returns the number of matches."""
+    if batch_size > 1:
+        return _match_batched(model, todo, cache, writer, intrinsics, device, batch_size, name, progress)
+    n_matches = 0
+    estimate = RateEstimate(f"match ({name})", len(todo), "pairs") if progress else None
+    for a, b in tqdm(todo, desc=f"match ({name})", unit="pair", disable=not todo or not progress):
+        if estimate:
+            estimate.tick()
+        K0 = intrinsics.get(a) if intrinsics else None
+        K1 = intrinsics.get(b) if intrinsics else None
+        data = pair_inputs(cache(a), cache(b), K0, K1)
+        data = {k: (v.to(device) if not k.startswith("image") else v) for k, v in data.items()}
+        with torch.no_grad():
+            pred = model(data)
+        m0 = pred["matches0"][0].cpu().numpy().astype(np.int32)
+        s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
+        n_matches += int((m0 > -1).sum())
+        writer.add(names_to_pair(a, b), {"matches0": m0, "matching_scores0": s0})
+        faults.checkpoint("match", writer.added)
+    return n_matches
+
+
 def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writer: H5Writer,
-                   intrinsics: dict | None, device: str, batch_size: int, name: str) -> int:
+                   intrinsics: dict | None, device: str, batch_size: int, name: str, progress: bool = True) -> int:
     """The batched loop of ``main``: one reader and one writer thread around the forward; returns #matches."""
     batches = batch_pairs(todo, cache, intrinsics, batch_size)
 
@@ -189,9 +209,10 @@ def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writ
 
     n_matches = 0
     written = None
-    estimate = RateEstimate(f"match ({name})", len(todo), "pairs")
+    estimate = RateEstimate(f"match ({name})", len(todo), "pairs") if progress else None
     with ThreadPoolExecutor(1, "match-read") as reader, ThreadPoolExecutor(1, "match-write") as writing, \
-            tqdm(total=len(todo), desc=f"match ({name}, batch {batch_size})", unit="pair", disable=not todo) as bar:
+            tqdm(total=len(todo), desc=f"match ({name}, batch {batch_size})", unit="pair",
+                 disable=not todo or not progress) as bar:
         loading = reader.submit(load, batches[0]) if batches else None
         for i, batch in enumerate(batches):
             data = loading.result()
@@ -205,7 +226,8 @@ def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writ
                 n_matches += written.result()
             written = writing.submit(store, batch, m0, s0)
             bar.update(len(batch))
-            estimate.tick(len(batch))
+            if estimate:
+                estimate.tick(len(batch))
         if written is not None:
             n_matches += written.result()
     return n_matches

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from . import config as config_mod, extract, faults, lock, match
+from . import config as config_mod, executor, extract, faults, lock, match
 from .io import atomic_write_json, config_hash, get_keypoints, get_matches, read_pairs, write_pairs
 from .match import unique_pairs
 
@@ -221,11 +221,12 @@ def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None
 
     extract_conf = {k: v for k, v in conf["extract"].items() if k != "backend"}
     features = timed("extract", extract.main, extract_conf, image_dir,
-                     features or outputs / f"features-{config_hash(extract_conf)[:8]}.h5", names, overwrite)
+                     features or outputs / f"features-{config_hash(extract_conf)[:8]}.h5", names, overwrite,
+                     executor=conf["executor"])
     pairs_path = timed("pairs", make_pairs, names, outputs / "pairs-sfm.txt", pairs_method, overlap, pairs_file)
     tag = f"{conf['matcher']['name']}-{config_hash(conf['matcher'])[:8]}"
     matches = timed("match", match.main, conf["matcher"], pairs_path, features, outputs / f"matches-sfm-{tag}.h5",
-                    overwrite, None, conf["device"], conf["match"]["batch_size"])
+                    overwrite, None, conf["device"], conf["match"]["batch_size"], conf["executor"])
     sfm = outputs / "sfm"
     if (sfm / "points3D.bin").exists() and not overwrite:
         rec = pycolmap.Reconstruction(str(sfm))
@@ -314,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refuse a model holding fewer than this share of the images "
                         f"(default {DEFAULT_MIN_REGISTERED})")
     p.add_argument("--overwrite", action="store_true", help="recompute every step")
+    executor.add_arguments(p)
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -323,8 +325,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
     try:
         conf = config_mod.load(args.config, args.overrides, args.matcher)
+        executor.apply_arguments(conf, args)
         camera = parse_camera(args.camera) if args.camera else None
-        with lock.hold(args.outputs):
+        with lock.hold(args.outputs), executor.session(conf["executor"]):
             manifest = run(args.images, args.outputs, conf, camera, pairs_method=args.pairs, overlap=args.overlap,
                            pairs_file=args.pairs_file, min_registered=args.min_registered,
                            refine_intrinsics=args.refine_intrinsics, overwrite=args.overwrite)

@@ -1,0 +1,242 @@
+"""Where extraction and matching run: in this process (``local``, the default) or as Ray tasks (``ray``).
+
+With ``executor.name: ray`` a stage cuts its remaining work into chunks (``chunk_images`` images,
+``chunk_pairs`` pairs) and submits one Ray task per chunk. Each task adds its items to the stage's output
+through the project's crash-safe writer, as part files of its own (``OUT.h5.parts/part-ray-KEY-*.h5``), and
+the driver merges the parts into ``OUT.h5`` when every task is done: the file holds the same datasets as a
+local run. A task whose worker dies is retried by Ray (``max_retries``) and skips the items its earlier try
+already flushed; a rerun after a crash of the driver skips every finished part, as a local run does.
+
+Every node must see the image and output folders at the same paths (a shared filesystem) and have this
+package installed. Without ``address`` the driver starts a one-machine cluster on 127.0.0.1 (no dashboard)
+and shuts it down at the end; with one (``auto`` or ``HOST:PORT``) it joins a cluster started with
+``ray start --head``. Ray is an optional extra: ``pip install -e ".[ray]"``.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+from tqdm import tqdm
+
+from .h5store import H5Writer
+
+logger = logging.getLogger("loc_pipeline")
+
+DEFAULT_CONF = {
+    "name": "local",
+    "address": None,
+    "local_cpus": None,
+    "chunk_images": 16,
+    "chunk_pairs": 32,
+    "num_cpus": 1,
+    "num_gpus": 0.0,
+    "threads": None,
+    "max_retries": 3,
+}
+"""``address``: a running cluster (``auto``, ``HOST:PORT``) or None to start one on this machine with
+``local_cpus`` CPUs (None: all). Each task asks for ``num_cpus`` CPUs and ``num_gpus`` GPUs (> 0 runs it on
+CUDA) and runs torch on ``threads`` threads (None: ``num_cpus``)."""
+
+
+class ExecutorError(RuntimeError):
+    """Ray asked for but not installed, or a cluster that cannot be reached."""
+
+
+def add_arguments(parser) -> None:
+    """The ``--executor`` and ``--ray-address`` options of the localize and reconstruct CLIs."""
+    parser.add_argument("--executor", choices=("local", "ray"),
+                        help="where extraction and matching run (default: the config's executor.name, 'local'); "
+                             "'ray' runs chunks of them as Ray tasks and writes the same files (docs/usage.md)")
+    parser.add_argument("--ray-address", help="join this Ray cluster ('auto' or HOST:PORT) instead of starting "
+                                              "one on this machine; needs --executor ray")
+
+
+def apply_arguments(conf: dict, args) -> None:
+    """``--executor`` / ``--ray-address`` into the config's ``executor`` section."""
+    from matchers.base import ConfigError
+    if args.executor:
+        conf["executor"]["name"] = args.executor
+    if args.ray_address:
+        if conf["executor"]["name"] != "ray":
+            raise ConfigError("--ray-address needs --executor ray (or executor.name: ray in the config)")
+        conf["executor"]["address"] = args.ray_address
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError as err:
+        raise ExecutorError("config key 'executor.name' is 'ray' but Ray is not installed: "
+                            "pip install -e \".[ray]\" (or use --executor local)") from err
+    return ray
+
+
+@contextlib.contextmanager
+def session(conf: dict) -> Iterator[None]:
+    """Ray connected for the duration of the block (a no-op for the local executor or when already connected).
+
+    A cluster started here listens on 127.0.0.1 only: Ray binds to the loopback address when its cluster mode
+    is off (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read when Ray is first imported; if Ray was imported
+    before, the flag it derived is switched off for the start).
+    """
+    if conf["name"] != "ray":
+        yield
+        return
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if not conf["address"]:
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    ray = _ray()
+    if ray.is_initialized():
+        yield
+        return
+    try:
+        if conf["address"]:
+            ray.init(address=conf["address"], log_to_driver=False)
+        else:
+            with _loopback_only():
+                ray.init(address="local", num_cpus=conf["local_cpus"] or os.cpu_count(), include_dashboard=False,
+                         _node_ip_address="127.0.0.1", log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        raise ExecutorError(f"executor.address={conf['address']!r}: cannot start or join a Ray cluster: "
+                            f"{err}") from err
+    try:
+        resources = ray.cluster_resources()
+        logger.info("ray: %s, %g CPUs, %g GPUs", conf["address"] or "local cluster on 127.0.0.1",
+                    resources.get("CPU", 0), resources.get("GPU", 0))
+        yield
+    finally:
+        ray.shutdown()
+
+
+@contextlib.contextmanager
+def _loopback_only() -> Iterator[None]:
+    from ray._private import ray_constants
+    before = ray_constants.ENABLE_RAY_CLUSTER
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = before
+
+
+def chunk_key(items: Sequence) -> str:
+    """A name for a chunk that depends only on its items (so a retried or resumed chunk finds its parts)."""
+    return hashlib.sha1(json.dumps(list(items)).encode()).hexdigest()[:12]
+
+
+def map_chunks(task: Callable, todo: Sequence, chunk_size: int, writer: H5Writer, executor: dict, label: str,
+               unit: str, **kwargs) -> list:
+    """Run ``task(writer_args, items, threads, **kwargs)`` as one Ray task per chunk of ``todo``, then merge.
+
+    Returns the tasks' return values (in completion order). ``writer`` is the stage's own writer: its output
+    file and provenance are what every task writes parts for, and it merges them at the end.
+    """
+    ray = _ray()
+    writer.flush()
+    chunks = [list(todo[i:i + chunk_size]) for i in range(0, len(todo), chunk_size)]
+    writer_args = {"path": str(writer.path), "config": writer.config, "what": writer.what}
+    threads = executor["threads"] or executor["num_cpus"]
+    with session(executor):
+        remote = ray.remote(task).options(num_cpus=executor["num_cpus"], num_gpus=executor["num_gpus"],
+                                          max_retries=executor["max_retries"])
+        kwargs_ref = ray.put(kwargs)
+        sizes = {}
+        for chunk in chunks:
+            sizes[remote.remote(writer_args, chunk_key(chunk), chunk, threads, kwargs_ref)] = len(chunk)
+        results = []
+        pending = list(sizes)
+        try:
+            with tqdm(total=len(todo), desc=f"{label} [ray, {len(chunks)} tasks]", unit=unit) as bar:
+                while pending:
+                    done, pending = ray.wait(pending, num_returns=1)
+                    for ref in done:
+                        results.append(_get(ray, ref, label, executor["max_retries"]))
+                        bar.update(sizes[ref])
+        finally:
+            for ref in pending:
+                ray.cancel(ref)
+    writer.finalize()
+    return results
+
+
+def _get(ray, ref, label: str, retries: int):
+    """A task's result; its own exception (e.g. an unreadable image) re-raised as itself, not wrapped."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as err:
+        cause = getattr(err, "cause", None)
+        if isinstance(cause, Exception):
+            raise cause from None
+        raise
+    except ray.exceptions.RayError as err:
+        raise ExecutorError(f"{label}: a Ray task failed and was retried {retries} time(s) "
+                            f"({type(err).__name__}: {str(err).splitlines()[0]}); the finished parts are kept, "
+                            "rerun to resume") from err
+
+
+def _task_writer(writer_args: dict, key: str) -> H5Writer:
+    return H5Writer(Path(writer_args["path"]), writer_args["config"], writer_args["what"], part_prefix=f"ray-{key}")
+
+
+def _set_threads(threads: int) -> None:
+    import cv2
+    import torch
+    torch.set_num_threads(int(threads))
+    cv2.setNumThreads(int(threads))
+
+
+def extract_chunk(writer_args: dict, key: str, names: list[str], threads: int, kwargs: dict) -> dict:
+    """Ray task: features of ``names`` into parts of the features file (skips what an earlier try flushed)."""
+    from .extract import extract_into
+    _set_threads(threads)
+    writer = _task_writer(writer_args, key)
+    todo = [n for n in names if n not in writer.done]
+    detector = kwargs["detector"]
+    detect = detector(kwargs["conf"]) if detector is not None and todo else None
+    try:
+        skipped, empty = extract_into(writer, todo, Path(kwargs["image_dir"]), kwargs["conf"],
+                                      kwargs["skip_unreadable"], detect, progress=False)
+    finally:
+        writer.flush()
+    return {"skipped": skipped, "empty": empty}
+
+
+_MODELS: dict[str, object] = {}
+
+
+def _model(conf: dict, device: str):
+    """The matcher of ``conf``, built once per worker process (Ray reuses its workers)."""
+    import matchers
+    key = json.dumps(conf, sort_keys=True, default=str) + device
+    if key not in _MODELS:
+        params = dict(conf)
+        name = params.pop("name")
+        _MODELS.clear()
+        _MODELS[key] = matchers.get(name)(params).eval().to(device)
+    return _MODELS[key]
+
+
+def match_chunk(writer_args: dict, key: str, pairs: list[list[str]], threads: int, kwargs: dict) -> int:
+    """Ray task: matches of ``pairs`` into parts of the matches file; returns the number of matches."""
+    from .match import FeatureCache, match_into, stored_pair_keys
+    _set_threads(threads)
+    device = kwargs["device"]
+    if device == "cpu" and _ray().get_gpu_ids():
+        device = "cuda"
+    writer = _task_writer(writer_args, key)
+    todo = [(a, b) for a, b in pairs if not stored_pair_keys(writer.done, a, b)]
+    intrinsics = kwargs["intrinsics"]
+    model = _model(kwargs["conf"], device)
+    cache = FeatureCache(kwargs["features"])
+    try:
+        return match_into(writer, model, todo, cache, intrinsics, device, kwargs["batch_size"],
+                          kwargs["conf"]["name"], progress=False)
+    finally:
+        writer.flush()
+        cache.close()
