@@ -88,7 +88,7 @@ def db_pairs(split: Split, conf: dict, out: Path, features: Path) -> Path:
         return pairs.exhaustive(out / "pairs-db.txt", split.db_names)
     if method == "vlad":
         return retrieval.main(features, split.db_names, split.db_names, out / f"pairs-db-vlad{c['num_matched']}.txt",
-                              conf["retrieval"], c["num_matched"], out)
+                              conf["retrieval"], c["num_matched"], out, image_dir=split.image_dir)
     if method == "covisibility":
         return pairs.from_covisibility(out / f"pairs-db-covis{c['num_matched']}.txt", split.reference_model,
                                        c["num_matched"])
@@ -106,7 +106,7 @@ def loc_pairs(split: Split, conf: dict, out: Path, features: Path) -> Path:
                                known=set(split.db_names) | set(qnames))
     if c["method"] == "vlad":
         return retrieval.main(features, split.db_names, qnames, out / f"pairs-loc-vlad{c['num_matched']}.txt",
-                              conf["retrieval"], c["num_matched"], out)
+                              conf["retrieval"], c["num_matched"], out, image_dir=split.image_dir)
     return pairs.exhaustive(out / "pairs-loc.txt", qnames, split.db_names)
 
 

@@ -6,32 +6,65 @@ word, then power normalization (signed square root), intra-normalization (L2 per
 Optional PCA whitening is fitted on the database. Queries get the ``num_matched`` most similar database
 images by cosine similarity, written as an hloc pairs file.
 
+``dense: true`` adds DenseVLAD's own descriptor: RootSIFT computed on a regular grid at several patch sizes of
+each image resized to ``dense_max_side``, with its own vocabulary (learned on at most ``vocabulary_images``
+database images), PCA-whitened on the database to ``dense_pca_dim`` dimensions and concatenated with the
+keypoint VLAD, so the similarity is the sum of both cosines. A grid does not depend on the detector, which
+finds other keypoints at night; on the embedded scene it did not localize more night queries (docs/results.md),
+so it is off by default.
+
 Files: ``vlad-vocab-<hash>.h5`` (``centres`` (K, D)) and ``vlad-<hash>.h5`` (hloc's global-descriptor layout:
-one group per image with ``global_descriptor``), both tagged with their config; the descriptors resume.
+one group per image with ``global_descriptor``), and ``vlad-dense-*`` likewise, all tagged with their config;
+the descriptors resume.
 """
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
+import cv2
 import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from .extract import read_gray
 from .h5store import H5Writer
 from .io import config_hash, read_features, write_pairs
 
 logger = logging.getLogger("loc_pipeline")
 
 DEFAULT_CONF = {"vocabulary_size": 64, "descriptors_per_image": 1000, "kmeans_iterations": 25,
-                "pca_whitening": False, "pca_dim": 256, "seed": 0}
+                "pca_whitening": False, "pca_dim": 256, "seed": 0,
+                "dense": False, "dense_max_side": 640, "dense_step": 8, "dense_sizes": [8, 12, 16],
+                "dense_pca_dim": 64, "vocabulary_images": 300}
+
+
+class RetrievalError(ValueError):
+    """Retrieval that cannot run as configured (e.g. dense descriptors without the image folder)."""
 
 
 def _descriptors(features: Path, name: str) -> torch.Tensor:
     """RootSIFT descriptors of one image as (N, D) float32."""
     return torch.from_numpy(read_features(features, name, ["descriptors"])["descriptors"].T.astype(np.float32))
+
+
+def dense_rootsift(path: Path, max_side: int, step: int, sizes: Sequence[int]) -> torch.Tensor:
+    """RootSIFT (N, 128) on a grid of ``step`` pixels at each patch size, on the image resized to ``max_side``."""
+    image = read_gray(path)
+    scale = max_side / max(image.shape)
+    if scale < 1:
+        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    h, w = image.shape
+    grid = [cv2.KeyPoint(float(x), float(y), float(size)) for size in sizes
+            for y in range(size, h - size, step) for x in range(size, w - size, step)]
+    _, desc = cv2.SIFT_create().compute(image, grid)
+    if desc is None:
+        return torch.zeros(0, 128)
+    desc = desc / np.maximum(desc.sum(1, keepdims=True), 1e-12)
+    return torch.from_numpy(np.sqrt(desc).astype(np.float32))
 
 
 def nearest_word(x: torch.Tensor, centres: torch.Tensor, block: int = 65536) -> torch.Tensor:
@@ -82,11 +115,12 @@ def vlad(desc: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     return v / v.norm().clamp(min=1e-12)
 
 
-def vocabulary(features: Path, db_names: Sequence[str], conf: dict, path: Path,
-               overwrite: bool = False) -> torch.Tensor:
-    """The k-means vocabulary of the database, cached in ``path`` (refused if made with another config)."""
+def vocabulary(source: Callable[[str], torch.Tensor], db_names: Sequence[str], conf: dict, path: Path,
+               overwrite: bool = False, source_tag: str = "features") -> torch.Tensor:
+    """The k-means vocabulary of the database descriptors ``source(name)``, cached in ``path``."""
     tag = config_hash({"vocab": {k: conf[k] for k in ("vocabulary_size", "descriptors_per_image",
-                                                      "kmeans_iterations", "seed")}, "db": sorted(db_names)})
+                                                      "kmeans_iterations", "seed")}, "db": sorted(db_names),
+                       **({} if source_tag == "features" else {"source": source_tag})})
     if path.exists() and not overwrite:
         with h5py.File(path, "r") as f:
             if f.attrs.get("config_hash") == tag:
@@ -94,7 +128,7 @@ def vocabulary(features: Path, db_names: Sequence[str], conf: dict, path: Path,
     g = np.random.default_rng(conf["seed"])
     sample = []
     for name in tqdm(db_names, desc="vocabulary sample", unit="img"):
-        desc = _descriptors(features, name)
+        desc = source(name)
         if len(desc) > conf["descriptors_per_image"]:
             desc = desc[np.sort(g.choice(len(desc), conf["descriptors_per_image"], replace=False))]
         sample.append(desc)
@@ -107,15 +141,15 @@ def vocabulary(features: Path, db_names: Sequence[str], conf: dict, path: Path,
     return centres
 
 
-def global_descriptors(features: Path, names: Sequence[str], centres: torch.Tensor, path: Path,
-                       overwrite: bool = False) -> Path:
-    """VLAD of every image into hloc's global-descriptor layout; resumes from its parts."""
-    provenance = {"vlad_centres": config_hash({"c": centres.numpy().round(6).tolist()}), "features": str(features)}
+def global_descriptors(source: Callable[[str], torch.Tensor], names: Sequence[str], centres: torch.Tensor, path: Path,
+                       overwrite: bool = False, source_tag: str = "") -> Path:
+    """VLAD of every image's ``source(name)`` into hloc's global-descriptor layout; resumes from its parts."""
+    provenance = {"vlad_centres": config_hash({"c": centres.numpy().round(6).tolist()}), "features": source_tag}
     writer = H5Writer(path, provenance, "global descriptors", overwrite=overwrite)
     todo = [n for n in dict.fromkeys(names) if n not in writer.done]
     try:
         for name in tqdm(todo, desc="vlad", unit="img", disable=not todo):
-            writer.add(name, {"global_descriptor": vlad(_descriptors(features, name), centres).numpy()})
+            writer.add(name, {"global_descriptor": vlad(source(name), centres).numpy()})
     finally:
         writer.flush()
     return writer.finalize()
@@ -140,17 +174,31 @@ def pca_whiten(db: np.ndarray, *others: np.ndarray, dim: int) -> list[np.ndarray
 
 
 def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], output: Path, conf: dict,
-         num_matched: int, cache_dir: Path, overwrite: bool = False) -> Path:
-    """Write the ``num_matched`` most similar database images of each query (itself excluded) to ``output``."""
+         num_matched: int, cache_dir: Path, overwrite: bool = False, image_dir: Path | None = None) -> Path:
+    """Write the ``num_matched`` most similar database images of each query (itself excluded) to ``output``.
+
+    ``image_dir`` (the images the features were extracted from) is needed for the dense descriptors.
+    """
     conf = {**DEFAULT_CONF, **conf}
     db_names, query_names = list(db_names), list(query_names)
-    tag = config_hash(conf)[:8]
-    centres = vocabulary(features, db_names, conf, cache_dir / f"vlad-vocab-{tag}.h5", overwrite)
-    descs = global_descriptors(features, list(dict.fromkeys(db_names + query_names)), centres,
-                               cache_dir / f"vlad-{tag}.h5", overwrite)
+    names = list(dict.fromkeys(db_names + query_names))
+    sparse_conf = {k: conf[k] for k in DEFAULT_CONF if not k.startswith("dense") and k != "vocabulary_images"}
+    tag = config_hash(sparse_conf)[:8]
+
+    def sparse(name):
+        return _descriptors(features, name)
+
+    centres = vocabulary(sparse, db_names, conf, cache_dir / f"vlad-vocab-{tag}.h5", overwrite)
+    descs = global_descriptors(sparse, names, centres, cache_dir / f"vlad-{tag}.h5", overwrite, str(features))
     db, q = read_global(descs, db_names), read_global(descs, query_names)
     if conf["pca_whitening"]:
         db, q = pca_whiten(db, q, dim=conf["pca_dim"])
+    if conf["dense"]:
+        if image_dir is None:
+            raise RetrievalError("config key 'retrieval.dense' is true but no image folder was given "
+                                 "(set retrieval.dense=false to use the keypoint descriptors only)")
+        dense_db, dense_q = dense_vlad(Path(image_dir), db_names, query_names, conf, cache_dir, overwrite)
+        db, q = np.hstack([db, dense_db]), np.hstack([q, dense_q])
     sim = q @ db.T
     index = {n: i for i, n in enumerate(db_names)}
     for i, name in enumerate(query_names):
@@ -162,6 +210,25 @@ def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], ou
     logger.info("pairs: %d VLAD retrieval pairs (top %d of %d database images, %d words) -> %s", len(pairs), k,
                 len(db_names), conf["vocabulary_size"], output)
     return write_pairs(output, pairs)
+
+
+def dense_vlad(image_dir: Path, db_names: list[str], query_names: list[str], conf: dict, cache_dir: Path,
+               overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """PCA-whitened VLAD of dense RootSIFT for the database and the queries (unit rows)."""
+    keys = ("dense_max_side", "dense_step", "dense_sizes")
+    source_tag = json.dumps({"images": str(image_dir), **{k: conf[k] for k in keys}}, sort_keys=True)
+    tag = config_hash({k: conf[k] for k in DEFAULT_CONF if k != "dense_pca_dim"})[:8]
+
+    def dense(name):
+        return dense_rootsift(image_dir / name, conf["dense_max_side"], conf["dense_step"], conf["dense_sizes"])
+
+    step = max(1, -(-len(db_names) // conf["vocabulary_images"]))
+    centres = vocabulary(dense, db_names[::step], conf, cache_dir / f"vlad-dense-vocab-{tag}.h5", overwrite,
+                         source_tag)
+    descs = global_descriptors(dense, list(dict.fromkeys(db_names + query_names)), centres,
+                               cache_dir / f"vlad-dense-{tag}.h5", overwrite, source_tag)
+    db, q = pca_whiten(read_global(descs, db_names), read_global(descs, query_names), dim=conf["dense_pca_dim"])
+    return db, q
 
 
 def recall_at_k(pairs: Sequence[tuple[str, str]], relevant: dict[str, set[str]]) -> float:

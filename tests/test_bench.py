@@ -1,4 +1,5 @@
 """The benchmark runs end to end on tiny sizes, and the batched match stage stores what one pair at a time does."""
+import importlib.util
 import json
 
 import h5py
@@ -104,3 +105,22 @@ def test_batches_group_equal_shapes_and_calibration(tmp_path):
         cache.close()
     assert sorted(map(len, batches)) == [1, 1, 1, 1, 2]
     assert [(names[0], names[1]), (names[0], names[2])] in batches
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed: pip install -e '.[ray]'")
+def test_scale_bench_compares_local_and_ray_and_plans_aachen(tmp_path):
+    from loc_pipeline import bench_scale
+    code = bench_scale.main(["--sizes", "12", "--modes", "local", "ray-1", "--keypoints", "256",
+                             "--rate-keypoints", "256", "--rate-matchers", "nearest_neighbor", "--no-docs",
+                             "--out", str(tmp_path)])
+    assert code == 0
+    result = json.loads((tmp_path / "scale.json").read_text())
+    local, ray = result["rows"]
+    assert (local["mode"], ray["mode"]) == ("local", "ray-1")
+    assert ray["identical_to_local"], ray["differences"]
+    assert all(local["stages_s"][s] is not None for s in bench_scale.STAGES)
+    assert local["peak_rss_mib"]["extract"] > 0
+    assert local["loc_pairs"] == 4 * 10, "VLAD top 10 for each of the 4 queries"
+    hours = result["plan"]["hours_1_worker"]
+    assert hours["extract"] > 0 and hours["match (nearest_neighbor)"] > 0
+    assert "Aachen v1.1" in (tmp_path / "scale.md").read_text()
