@@ -1,7 +1,11 @@
-"""The one-off stage time estimate."""
+"""The one-off stage time estimate and the stage peak-memory sampler."""
 import logging
+import time
 
-from loc_pipeline.progress import RateEstimate, format_duration
+import numpy as np
+import pytest
+
+from loc_pipeline.progress import PeakMemory, RateEstimate, format_duration
 
 
 def test_estimate_logged_once_after_warmup(caplog):
@@ -15,3 +19,14 @@ def test_estimate_logged_once_after_warmup(caplog):
 
 def test_format_duration():
     assert format_duration(30) == "30 s" and format_duration(600) == "10 min" and format_duration(7200) == "2.0 h"
+
+
+def test_peak_memory_sees_a_temporary_allocation():
+    if PeakMemory.rss_mib() is None:
+        pytest.skip("no /proc/self/statm on this system: peak memory is not measured here")
+    before = PeakMemory.rss_mib()
+    with PeakMemory(interval=0.01) as peak:
+        block = np.ones(200 * 2**20 // 8)
+        time.sleep(0.1)
+        del block
+    assert peak.peak_mib - before > 150, (before, peak.peak_mib)
