@@ -28,7 +28,9 @@ class H5Writer:
     def __init__(self, path: Path, config: dict, what: str, overwrite: bool = False,
                  flush_items: int | None = None, flush_seconds: float = 30.0, part_prefix: str = ""):
         """``part_prefix`` names this writer's parts ``part-PREFIX-NNNNNN.h5``: writers in several processes
-        (the Ray executor's tasks) then add parts to one output without taking each other's names."""
+        (the Ray executor's tasks) then add parts to one output without taking each other's names. Such a
+        writer resumes from its own parts only (its driver has already left out what the output holds), so
+        starting one costs the same however many parts the other tasks have written."""
         self.path = Path(path)
         self.part_prefix = f"{part_prefix}-" if part_prefix else ""
         self.parts_dir = self.path.with_name(self.path.name + ".parts")
@@ -44,7 +46,7 @@ class H5Writer:
             shutil.rmtree(self.parts_dir, ignore_errors=True)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.done: set[str] = set()
-        if self.path.exists():
+        if self.path.exists() and not self.part_prefix:
             check_provenance(self.path, config, what)
             self.done.update(list_h5_names(self.path))
         for part in self._parts():
@@ -59,7 +61,8 @@ class H5Writer:
                 part.unlink()
 
     def _parts(self) -> list[Path]:
-        return sorted(self.parts_dir.glob("part-*.h5")) if self.parts_dir.exists() else []
+        pattern = f"part-{self.part_prefix}*.h5"
+        return sorted(self.parts_dir.glob(pattern)) if self.parts_dir.exists() else []
 
     def add(self, name: str, datasets: dict[str, np.ndarray], attrs: dict[str, dict] | None = None) -> None:
         """Queue one item (``name`` may contain '/', giving nested groups as in hloc)."""
@@ -101,6 +104,9 @@ class H5Writer:
 
     def finalize(self) -> Path:
         """Merge the parts into the final file (atomic replace) and remove them."""
+        if self.part_prefix:
+            raise RuntimeError(f"{self.path}: a writer with a part prefix only adds parts; a writer without one "
+                               "merges them")
         self.flush()
         parts = self._parts()
         if not parts and self.path.exists():

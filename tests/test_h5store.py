@@ -8,6 +8,7 @@ import time
 
 import h5py
 import numpy as np
+import pytest
 
 from loc_pipeline.h5store import H5Writer
 from loc_pipeline.io import list_h5_names
@@ -89,3 +90,26 @@ def test_sigkill_mid_write_leaves_only_complete_parts(tmp_path):
     with h5py.File(path) as f:
         for name in list_h5_names(path):
             assert (f[name]["keypoints"][()] == int(name[3:9])).all()
+
+
+def test_writers_with_part_prefixes_share_one_output(tmp_path):
+    """The Ray executor's layout: tasks add prefixed parts side by side, the driver's writer merges them all."""
+    config = {"k": 1}
+    data = items(10)
+    a = H5Writer(tmp_path / "out.h5", config, "features", flush_items=2, part_prefix="ray-a")
+    b = H5Writer(tmp_path / "out.h5", config, "features", flush_items=2, part_prefix="ray-b")
+    for i, (name, d) in enumerate(data):
+        (a if i % 2 else b).add(name, d)
+    a.flush(), b.flush()
+    again = H5Writer(tmp_path / "out.h5", config, "features", part_prefix="ray-a")
+    assert again.done == {name for i, (name, _) in enumerate(data) if i % 2}, "resumes from its own parts only"
+    with pytest.raises(RuntimeError, match="only adds parts"):
+        again.finalize()
+    H5Writer(tmp_path / "out.h5", config, "features").finalize()
+    reference = H5Writer(tmp_path / "ref.h5", config, "features")
+    for name, d in data:
+        reference.add(name, d)
+    reference.finalize()
+    merged, expected = dump(tmp_path / "out.h5"), dump(tmp_path / "ref.h5")
+    assert merged.keys() == expected.keys() and all(np.array_equal(merged[k], expected[k]) for k in merged)
+    assert not (tmp_path / "out.h5.parts").exists()
