@@ -13,6 +13,11 @@ keypoint VLAD, so the similarity is the sum of both cosines. A grid does not dep
 finds other keypoints at night; on the embedded scene it did not localize more night queries (docs/results.md),
 so it is off by default.
 
+``rerank_candidates: N`` re-ranks each query's top N by the number of mutual nearest-neighbour matches that
+pass the ratio test (``rerank_ratio``) between the ``rerank_keypoints`` highest-scoring keypoints of both
+images (ties by VLAD similarity), then keeps the top ``num_matched``: a cheap local-feature check on a few
+hundred thousand descriptor products per candidate, against the full matching of the pairs that remain.
+
 Files: ``vlad-vocab-<hash>.h5`` (``centres`` (K, D)) and ``vlad-<hash>.h5`` (hloc's global-descriptor layout:
 one group per image with ``global_descriptor``), and ``vlad-dense-*`` likewise, all tagged with their config;
 the descriptors resume.
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections import OrderedDict
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -29,6 +35,8 @@ import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
+
+from matchers.nearest_neighbor import descriptor_similarity, find_nn, mutual_check
 
 from .extract import read_gray
 from .h5store import H5Writer
@@ -39,7 +47,8 @@ logger = logging.getLogger("loc_pipeline")
 DEFAULT_CONF = {"vocabulary_size": 64, "descriptors_per_image": 1000, "kmeans_iterations": 25,
                 "pca_whitening": False, "pca_dim": 256, "seed": 0,
                 "dense": False, "dense_max_side": 640, "dense_step": 8, "dense_sizes": [8, 12, 16],
-                "dense_pca_dim": 64, "vocabulary_images": 300}
+                "dense_pca_dim": 64, "vocabulary_images": 300,
+                "rerank_candidates": 30, "rerank_keypoints": 1024, "rerank_ratio": 0.8}
 
 
 class RetrievalError(ValueError):
@@ -182,7 +191,8 @@ def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], ou
     conf = {**DEFAULT_CONF, **conf}
     db_names, query_names = list(db_names), list(query_names)
     names = list(dict.fromkeys(db_names + query_names))
-    sparse_conf = {k: conf[k] for k in DEFAULT_CONF if not k.startswith("dense") and k != "vocabulary_images"}
+    sparse_conf = {k: conf[k] for k in DEFAULT_CONF
+                   if not k.startswith(("dense", "rerank")) and k != "vocabulary_images"}
     tag = config_hash(sparse_conf)[:8]
 
     def sparse(name):
@@ -206,10 +216,55 @@ def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], ou
             sim[i, index[name]] = -np.inf
     k = min(num_matched, len(db_names) - (1 if set(query_names) & set(db_names) else 0))
     top = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    if conf["rerank_candidates"] > k:
+        top = rerank(features, query_names, db_names, sim, conf["rerank_candidates"], k, conf["rerank_keypoints"],
+                     conf["rerank_ratio"])
     pairs = [(name, db_names[j]) for i, name in enumerate(query_names) for j in top[i]]
-    logger.info("pairs: %d VLAD retrieval pairs (top %d of %d database images, %d words) -> %s", len(pairs), k,
-                len(db_names), conf["vocabulary_size"], output)
+    logger.info("pairs: %d VLAD retrieval pairs (top %d of %d database images, %d words%s) -> %s", len(pairs), k,
+                len(db_names), conf["vocabulary_size"],
+                f", re-ranked from {conf['rerank_candidates']}" if conf["rerank_candidates"] > k else "", output)
     return write_pairs(output, pairs)
+
+
+def strongest_descriptors(features: Path, name: str, keypoints: int) -> torch.Tensor:
+    """Descriptors (D, n) of the ``keypoints`` highest-scoring keypoints of ``name`` (the first ones if the
+    file has no scores)."""
+    data = read_features(features, name)
+    order = (np.argsort(-data["scores"], kind="stable") if "scores" in data
+             else np.arange(data["descriptors"].shape[1]))[:keypoints]
+    return torch.from_numpy(data["descriptors"][:, order].astype(np.float32))
+
+
+def count_matches(desc0: torch.Tensor, desc1: torch.Tensor, ratio: float) -> int:
+    """Mutual nearest neighbours passing the ratio test between two (D, n) descriptor sets (hloc's rules)."""
+    if desc0.shape[1] < 2 or desc1.shape[1] < 2:
+        return 0
+    sim = descriptor_similarity(desc0[None], desc1[None])
+    m0, _ = find_nn(sim, ratio, None)
+    m1, _ = find_nn(sim.transpose(1, 2), ratio, None)
+    return int((mutual_check(m0, m1) > -1).sum())
+
+
+def rerank(features: Path, query_names: Sequence[str], db_names: Sequence[str], sim: np.ndarray, candidates: int,
+           k: int, keypoints: int, ratio: float) -> np.ndarray:
+    """Indices (Q, k) of each query's top ``candidates`` re-ordered by ``count_matches``, then VLAD similarity."""
+    cache: OrderedDict[str, torch.Tensor] = OrderedDict()
+
+    def descriptors(name):
+        if name not in cache:
+            cache[name] = strongest_descriptors(features, name, keypoints)
+            if len(cache) > 1024:
+                cache.popitem(last=False)
+        cache.move_to_end(name)
+        return cache[name]
+
+    out = np.empty((len(query_names), k), dtype=np.int64)
+    for i, name in enumerate(tqdm(query_names, desc="re-rank", unit="query")):
+        pool = [j for j in np.argsort(-sim[i], kind="stable")[:candidates] if np.isfinite(sim[i, j])]
+        query = descriptors(name)
+        counts = {j: count_matches(query, descriptors(db_names[j]), ratio) for j in pool}
+        out[i] = sorted(pool, key=lambda j: (-counts[j], -sim[i, j]))[:k]
+    return out
 
 
 def dense_vlad(image_dir: Path, db_names: list[str], query_names: list[str], conf: dict, cache_dir: Path,
@@ -217,7 +272,7 @@ def dense_vlad(image_dir: Path, db_names: list[str], query_names: list[str], con
     """PCA-whitened VLAD of dense RootSIFT for the database and the queries (unit rows)."""
     keys = ("dense_max_side", "dense_step", "dense_sizes")
     source_tag = json.dumps({"images": str(image_dir), **{k: conf[k] for k in keys}}, sort_keys=True)
-    tag = config_hash({k: conf[k] for k in DEFAULT_CONF if k != "dense_pca_dim"})[:8]
+    tag = config_hash({k: conf[k] for k in DEFAULT_CONF if k != "dense_pca_dim" and not k.startswith("rerank")})[:8]
 
     def dense(name):
         return dense_rootsift(image_dir / name, conf["dense_max_side"], conf["dense_step"], conf["dense_sizes"])

@@ -108,3 +108,29 @@ def test_keypoint_and_dense_vlad_retrieve_the_right_scene(strecha_dir, tmp_path)
                                           tmp_path, image_dir=images))
         assert len(pairs) == 4
         assert all(q.split("/")[0] == d.split("/")[0] for q, d in pairs), (dense, pairs)
+
+
+def test_count_matches_and_rerank_put_the_true_match_first(tmp_path):
+    """A database image with the query's own descriptors wins the re-ranking though VLAD put it last."""
+    rng = np.random.default_rng(3)
+
+    def unit(n):
+        d = np.abs(rng.normal(size=(128, n))).astype(np.float32)
+        return d / np.linalg.norm(d, axis=0)
+
+    query = unit(300)
+    db = {f"db/{i}.jpg": unit(300) for i in range(5)}
+    db["db/same.jpg"] = query + 0.01 * unit(300)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        for name, d in {"q.jpg": query, **db}.items():
+            f.create_group(name)["descriptors"] = d / np.linalg.norm(d, axis=0)
+            f[name]["scores"] = rng.uniform(size=d.shape[1]).astype(np.float32)
+    t = lambda x: torch.from_numpy(x)  # noqa: E731
+    assert retrieval.count_matches(t(query), t(query), 0.8) == 300
+    assert retrieval.count_matches(t(query), t(db["db/0.jpg"]), 0.8) < 30
+    names = list(db)
+    sim = np.array([[0.9, 0.8, 0.7, 0.6, 0.5, 0.1]])
+    top = retrieval.rerank(tmp_path / "f.h5", ["q.jpg"], names, sim, candidates=6, k=2, keypoints=200, ratio=0.8)
+    assert names[top[0, 0]] == "db/same.jpg"
+    top = retrieval.rerank(tmp_path / "f.h5", ["q.jpg"], names, sim, candidates=3, k=2, keypoints=200, ratio=0.8)
+    assert "db/same.jpg" not in [names[j] for j in top[0]], "only the top candidates are re-ranked"
