@@ -39,3 +39,12 @@ def single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def small_town(tmp_path_factory) -> Path:
+    """The embedded town with 12 database images and 3 day + 3 night queries at 640x480 (seconds to render)."""
+    from loc_pipeline.datasets import synthetic
+    root = tmp_path_factory.mktemp("scene") / "synthetic"
+    synthetic.generate(root, seed=0, num_db=12, num_day=3, num_night=3, width=640, height=480)
+    return root

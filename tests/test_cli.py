@@ -5,16 +5,13 @@ import shutil
 import pytest
 
 from loc_pipeline import localize
-from loc_pipeline.datasets import synthetic
 
 FAST = ["--set", "extract.max_keypoints=1024"]
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene") / "synthetic"
-    synthetic.generate(root, seed=0, num_db=12, num_day=3, num_night=3, width=640, height=480)
-    return root
+def scene(small_town):
+    return small_town
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ from pathlib import Path
 import pytest
 
 from loc_pipeline import config as config_mod, executor, extract, localize, match
-from loc_pipeline.datasets import synthetic
 from loc_pipeline.io import h5_differences, write_pairs
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
@@ -24,10 +23,8 @@ RAY = dict(executor.DEFAULT_CONF, name="ray", local_cpus=2, threads=1, chunk_ima
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene") / "synthetic"
-    synthetic.generate(root, seed=0, num_db=12, num_day=3, num_night=3, width=640, height=480)
-    return root
+def scene(small_town):
+    return small_town
 
 
 @pytest.fixture(scope="module")
