@@ -6,7 +6,7 @@ For each size the embedded town is rendered with that many database images (and 
 half day, half night) and the whole job runs as a user would run it at city scale: database pairs from the
 poses (20 per image), query pairs from VLAD retrieval (top 10), in one subprocess per mode:
 
-- ``local``: this process's executor, torch on 1 thread (the same work as one Ray worker);
+- ``local``: the default executor, torch and OpenCV on 1 thread (the same work as one Ray worker);
 - ``ray-K``: ``--executor ray`` on a cluster started on this machine with K CPUs (K workers of 1 thread).
 
 Stage times and the driver's peak resident memory come from each run's manifest; a Ray run's results.txt and h5
@@ -44,6 +44,11 @@ PAPER_LECOT_MS = 74.0
 """LeCoT paper: 74 ms per pair on an RTX 3090 (their figure, not measured here)."""
 
 
+LOCAL_ENTRY = ("import sys, cv2; cv2.setNumThreads(1); from loc_pipeline.localize import main; "
+               "sys.exit(main(sys.argv[1:]))")
+"""The localize CLI with OpenCV on one thread, as in a Ray task (torch follows OMP_NUM_THREADS=1)."""
+
+
 def scene_for(size: int, work: Path) -> Path:
     queries = max(2, size // 12)
     return synthetic.generate(work / f"town-{size}", seed=0, num_db=size, num_day=queries, num_night=queries)
@@ -51,7 +56,7 @@ def scene_for(size: int, work: Path) -> Path:
 
 def run_mode(scene: Path, out: Path, mode: str, keypoints: int, matcher: str) -> dict:
     """One whole localization run in a subprocess; its manifest, wall time and the command."""
-    command = [sys.executable, "-m", "loc_pipeline.localize", "--dataset", "synthetic", "--data-dir", str(scene),
+    command = [sys.executable, "-c", LOCAL_ENTRY, "--dataset", "synthetic", "--data-dir", str(scene),
                "--outputs", str(out), "--matcher", matcher, "--set", f"extract.max_keypoints={keypoints}",
                "--set", "pairs.db.method=poses", "--set", "pairs.loc.method=vlad", "--set", "pairs.loc.num_matched=10"]
     if mode.startswith("ray-"):
@@ -64,7 +69,7 @@ def run_mode(scene: Path, out: Path, mode: str, keypoints: int, matcher: str) ->
         raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}):\n{done.stderr[-3000:]}")
     manifest = json.loads((out / "manifest.json").read_text())
     return {"wall_s": round(wall, 1), "manifest": manifest,
-            "command": " ".join(shlex.quote(c) for c in command[1:])}
+            "command": "python -m loc_pipeline.localize " + " ".join(shlex.quote(c) for c in command[3:])}
 
 
 def summarize(size: int, mode: str, run: dict, out: Path, reference: Path | None) -> dict:
@@ -122,10 +127,12 @@ def plan(rows: list[dict], rates: dict) -> dict:
     tri_per_img = (one["stages_s"]["triangulate"] or 0) / db_images
     queries = 2 * max(2, largest // 12)
     loc_per_query = (one["stages_s"]["localize"] or 0) / queries
+    retrieval_per_img = (one["stages_s"]["pairs_loc"] or 0) / (db_images + queries)
     hours = {"extract": (a["db_images"] + a["queries"]) / rates["extract_img_per_s"] / 3600}
     for name in ("nearest_neighbor", "lecot"):
         if f"{name}_pairs_per_s" in rates:
             hours[f"match ({name})"] = (a["db_pairs"] + a["loc_pairs"]) / rates[f"{name}_pairs_per_s"] / 3600
+    hours["retrieval (VLAD + re-rank)"] = retrieval_per_img * (a["db_images"] + a["queries"]) / 3600
     hours["triangulate"] = tri_per_img * a["db_images"] / 3600
     hours["localize"] = loc_per_query * a["queries"] / 3600
     return {"efficiency_2_workers": efficiency, "hours_1_worker": hours,
@@ -173,7 +180,7 @@ def markdown(result: dict) -> str:
               "| stage | 1 worker | 2 workers | 8 workers | 32 workers |", "|---|---|---|---|---|"]
     for stage, h in p["hours_1_worker"].items():
         cells = [h] + [h / (k * (eff or 1.0)) for k in (2, 8, 32)]
-        lines.append(f"| {stage} | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
+        lines.append(f"| {stage} | " + " | ".join(f"{c:.2f}" for c in cells) + " |")
     lines += ["", f"LeCoT on one GPU at the paper's 74 ms per pair (RTX 3090, not measured here): "
               f"{p['lecot_gpu_paper_hours']:.1f} h for the matching."]
     return "\n".join(lines) + "\n"

@@ -1,7 +1,8 @@
 """Image retrieval without network weights: VLAD over the project's RootSIFT descriptors (DenseVLAD tradition).
 
 A vocabulary of ``vocabulary_size`` words is learned by k-means (k-means++ seeding, Lloyd iterations) on a
-sample of the database descriptors. Each image's VLAD sums the residuals of its descriptors to their nearest
+sample of the database descriptors (``descriptors_per_image`` from each of at most ``vocabulary_images`` database
+images, evenly spread, so its memory does not grow with the map). Each image's VLAD sums the residuals of its descriptors to their nearest
 word, then power normalization (signed square root), intra-normalization (L2 per word) and a global L2 norm.
 Optional PCA whitening is fitted on the database. Queries get the ``num_matched`` most similar database
 images by cosine similarity, written as an hloc pairs file.
@@ -198,7 +199,8 @@ def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], ou
     def sparse(name):
         return _descriptors(features, name)
 
-    centres = vocabulary(sparse, db_names, conf, cache_dir / f"vlad-vocab-{tag}.h5", overwrite)
+    step = max(1, -(-len(db_names) // conf["vocabulary_images"]))
+    centres = vocabulary(sparse, db_names[::step], conf, cache_dir / f"vlad-vocab-{tag}.h5", overwrite)
     descs = global_descriptors(sparse, names, centres, cache_dir / f"vlad-{tag}.h5", overwrite, str(features))
     db, q = read_global(descs, db_names), read_global(descs, query_names)
     if conf["pca_whitening"]:
@@ -253,7 +255,7 @@ def rerank(features: Path, query_names: Sequence[str], db_names: Sequence[str], 
     def descriptors(name):
         if name not in cache:
             cache[name] = strongest_descriptors(features, name, keypoints)
-            if len(cache) > 1024:
+            if len(cache) > 256:
                 cache.popitem(last=False)
         cache.move_to_end(name)
         return cache[name]
