@@ -49,9 +49,14 @@ LOCAL_ENTRY = ("import sys, cv2; cv2.setNumThreads(1); from loc_pipeline.localiz
 """The localize CLI with OpenCV on one thread, as in a Ray task (torch follows OMP_NUM_THREADS=1)."""
 
 
+def queries_for(size: int) -> int:
+    """Queries of the town with ``size`` database images: one per 6, half day, half night."""
+    return 2 * max(2, size // 12)
+
+
 def scene_for(size: int, work: Path) -> Path:
-    queries = max(2, size // 12)
-    return synthetic.generate(work / f"town-{size}", seed=0, num_db=size, num_day=queries, num_night=queries)
+    half = queries_for(size) // 2
+    return synthetic.generate(work / f"town-{size}", seed=0, num_db=size, num_day=half, num_night=half)
 
 
 def run_mode(scene: Path, out: Path, mode: str, keypoints: int, matcher: str) -> dict:
@@ -123,11 +128,9 @@ def plan(rows: list[dict], rates: dict) -> dict:
     two = next((r for r in rows if r["size"] == largest and r["mode"] == "ray-2"), None)
     efficiency = (one["stage_total_s"] / (2 * two["stage_total_s"])) if two else None
     a = AACHEN_V11
-    db_images = next(r for r in rows if r["size"] == largest)["size"]
-    tri_per_img = (one["stages_s"]["triangulate"] or 0) / db_images
-    queries = 2 * max(2, largest // 12)
-    loc_per_query = (one["stages_s"]["localize"] or 0) / queries
-    retrieval_per_img = (one["stages_s"]["pairs_loc"] or 0) / (db_images + queries)
+    tri_per_img = (one["stages_s"]["triangulate"] or 0) / largest
+    loc_per_query = (one["stages_s"]["localize"] or 0) / queries_for(largest)
+    retrieval_per_img = (one["stages_s"]["pairs_loc"] or 0) / (largest + queries_for(largest))
     hours = {"extract": (a["db_images"] + a["queries"]) / rates["extract_img_per_s"] / 3600}
     for name in ("nearest_neighbor", "lecot"):
         if f"{name}_pairs_per_s" in rates:
@@ -155,7 +158,7 @@ def markdown(result: dict) -> str:
     for r in result["rows"]:
         ratio = r["stage_total_s"] / local_total[r["size"]] if r["size"] in local_total else None
         same = "" if r["mode"] == "local" else ("yes" if r.get("identical_to_local") else "**no**")
-        lines.append(f"| {r['size']} | {2 * max(2, r['size'] // 12)} | {r['db_pairs']} | {r['loc_pairs']} | "
+        lines.append(f"| {r['size']} | {queries_for(r['size'])} | {r['db_pairs']} | {r['loc_pairs']} | "
                      f"{r['mode']} | " + " | ".join(f"{r['stages_s'][s]:.1f}" if r['stages_s'][s] is not None
                                                    else "–" for s in STAGES) +
                      f" | {r['stage_total_s']:.1f} | {r['wall_s']:.1f} | "

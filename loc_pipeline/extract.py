@@ -152,7 +152,7 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
         from . import executor as executor_mod
         results = executor_mod.map_chunks(
             executor_mod.extract_chunk, todo, executor["chunk_images"], writer, executor, label, "img",
-            image_dir=image_dir, conf=conf, provenance=provenance, skip_unreadable=skip_unreadable,
+            image_dir=image_dir, conf=conf, skip_unreadable=skip_unreadable,
             detector=detector)
         skipped = [n for r in results for n in r["skipped"]]
         empty = sum(r["empty"] for r in results)

@@ -41,7 +41,7 @@ from matchers.nearest_neighbor import descriptor_similarity, find_nn, mutual_che
 
 from .extract import read_gray
 from .h5store import H5Writer
-from .io import config_hash, read_features, write_pairs
+from .io import config_hash, open_h5, read_features, write_pairs
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -125,6 +125,12 @@ def vlad(desc: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     return v / v.norm().clamp(min=1e-12)
 
 
+def vocabulary_sample(db_names: Sequence[str], conf: dict) -> list[str]:
+    """At most ``vocabulary_images`` database images, evenly spread, whose descriptors the k-means sees."""
+    step = max(1, -(-len(db_names) // conf["vocabulary_images"]))
+    return list(db_names[::step])
+
+
 def vocabulary(source: Callable[[str], torch.Tensor], db_names: Sequence[str], conf: dict, path: Path,
                overwrite: bool = False, source_tag: str = "features") -> torch.Tensor:
     """The k-means vocabulary of the database descriptors ``source(name)``, cached in ``path``."""
@@ -199,8 +205,8 @@ def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], ou
     def sparse(name):
         return _descriptors(features, name)
 
-    step = max(1, -(-len(db_names) // conf["vocabulary_images"]))
-    centres = vocabulary(sparse, db_names[::step], conf, cache_dir / f"vlad-vocab-{tag}.h5", overwrite)
+    centres = vocabulary(sparse, vocabulary_sample(db_names, conf), conf, cache_dir / f"vlad-vocab-{tag}.h5",
+                         overwrite)
     descs = global_descriptors(sparse, names, centres, cache_dir / f"vlad-{tag}.h5", overwrite, str(features))
     db, q = read_global(descs, db_names), read_global(descs, query_names)
     if conf["pca_whitening"]:
@@ -231,10 +237,12 @@ def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], ou
 def strongest_descriptors(features: Path, name: str, keypoints: int) -> torch.Tensor:
     """Descriptors (D, n) of the ``keypoints`` highest-scoring keypoints of ``name`` (the first ones if the
     file has no scores)."""
-    data = read_features(features, name)
-    order = (np.argsort(-data["scores"], kind="stable") if "scores" in data
-             else np.arange(data["descriptors"].shape[1]))[:keypoints]
-    return torch.from_numpy(data["descriptors"][:, order].astype(np.float32))
+    with open_h5(features) as f:
+        group = f[name]
+        desc = group["descriptors"][()]
+        scores = group["scores"][()] if "scores" in group else None
+    order = (np.argsort(-scores, kind="stable") if scores is not None else np.arange(desc.shape[1]))[:keypoints]
+    return torch.from_numpy(desc[:, order].astype(np.float32))
 
 
 def count_matches(desc0: torch.Tensor, desc1: torch.Tensor, ratio: float) -> int:
@@ -279,9 +287,8 @@ def dense_vlad(image_dir: Path, db_names: list[str], query_names: list[str], con
     def dense(name):
         return dense_rootsift(image_dir / name, conf["dense_max_side"], conf["dense_step"], conf["dense_sizes"])
 
-    step = max(1, -(-len(db_names) // conf["vocabulary_images"]))
-    centres = vocabulary(dense, db_names[::step], conf, cache_dir / f"vlad-dense-vocab-{tag}.h5", overwrite,
-                         source_tag)
+    centres = vocabulary(dense, vocabulary_sample(db_names, conf), conf, cache_dir / f"vlad-dense-vocab-{tag}.h5",
+                         overwrite, source_tag)
     descs = global_descriptors(dense, list(dict.fromkeys(db_names + query_names)), centres,
                                cache_dir / f"vlad-dense-{tag}.h5", overwrite, source_tag)
     db, q = pca_whiten(read_global(descs, db_names), read_global(descs, query_names), dim=conf["dense_pca_dim"])
