@@ -25,6 +25,7 @@ from .io import atomic_write_json, atomic_write_text, config_hash, read_poses, w
 logger = logging.getLogger("loc_pipeline")
 
 EXHAUSTIVE_MAX_DB = 60
+NIGHT_QUERY_DATASETS = ("strecha", "middlebury", "kitti", "custom")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,7 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-unreadable", action="store_true",
                    help="skip unreadable images with a warning instead of stopping")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic scene (default 0)")
-    p.add_argument("--folds", type=int, default=3, help="strecha / middlebury: number of query folds")
+    p.add_argument("--folds", type=int, default=3, help="strecha / middlebury / kitti: number of query folds")
+    p.add_argument("--night-queries", type=int, default=None, metavar="SEED",
+                   help="strecha / middlebury / kitti / custom with --gt: add a night-like copy of every query "
+                        "(dark, uneven light, noise; loc_pipeline.photometric), scored as 'night'")
     p.add_argument("--images", type=Path, help="custom: image folder")
     p.add_argument("--reference", type=Path, help="custom: COLMAP model of the database images")
     p.add_argument("--queries", type=Path, help="custom: query list with intrinsics")
@@ -185,6 +189,18 @@ def versions() -> dict:
             "numpy": np.__version__, "platform": platform.platform()}
 
 
+def with_night_queries(splits: list[Split], dataset: str, work_dir: Path, seed: int, gt: Path | None) -> list[Split]:
+    """Every split with a night-like twin of each query (``datasets.night``); only where GT poses exist."""
+    if dataset not in NIGHT_QUERY_DATASETS:
+        raise datasets.DatasetError(f"--night-queries: not for dataset '{dataset}' (it has night queries of its own "
+                                    f"or no ground truth); use it with {', '.join(NIGHT_QUERY_DATASETS)}")
+    if gt is not None:
+        for split in splits:
+            split.gt = split.gt or read_poses(gt)
+    from .datasets.night import add_night_queries
+    return [add_night_queries(split, work_dir, seed) for split in splits]
+
+
 def run(args: argparse.Namespace) -> dict:
     conf = config_mod.load(args.config, args.overrides, args.matcher)
     executor.apply_arguments(conf, args)
@@ -204,6 +220,8 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
                "pairs_loc": args.pairs_loc or conf["pairs"]["loc"]["file"]}
     start = time.perf_counter()
     splits = datasets.prepare(dataset, out / "derived", args.data_dir, **options)
+    if args.night_queries is not None:
+        splits = with_night_queries(splits, dataset, out / "derived", args.night_queries, args.gt)
     timings = {"prepare_dataset": round(time.perf_counter() - start, 3)}
     memory: dict[str, float] = {}
     entries, evaluations, tables = {}, {}, []

@@ -5,10 +5,11 @@ from pathlib import Path
 
 from .base import AACHEN_THRESHOLDS, PAPER_THRESHOLDS, DatasetError, Split
 
-NAMES = ("synthetic", "strecha", "middlebury", "custom", "aachen", "aachen_v1.1")
+NAMES = ("synthetic", "strecha", "middlebury", "kitti", "custom", "aachen", "aachen_v1.1")
 DEFAULT_DATA_DIRS = {"synthetic": "datasets/synthetic", "strecha": "datasets/strecha",
                      "middlebury": "datasets/middlebury/templeSparseRing", "aachen": "datasets/aachen",
-                     "aachen_v1.1": "datasets/aachen_v1.1"}
+                     "aachen_v1.1": "datasets/aachen_v1.1",
+                     "kitti": "datasets/kitti"}
 
 
 def prepare(name: str, work_dir: Path, data_dir: Path | None = None, **options) -> list[Split]:
@@ -35,6 +36,9 @@ def prepare(name: str, work_dir: Path, data_dir: Path | None = None, **options) 
     if name == "middlebury":
         from . import middlebury
         return middlebury.prepare(data_dir, work_dir, folds=options.get("folds", 3))
+    if name == "kitti":
+        from . import kitti
+        return kitti.prepare(data_dir, work_dir, folds=options.get("folds", 3))
     if name == "custom":
         from . import custom
         return custom.prepare(work_dir=work_dir, **options)

@@ -57,3 +57,20 @@ def write_reference_model(path: Path, images: Sequence[tuple[str, pycolmap.Camer
 def kfold_splits(names: Sequence[str], folds: int) -> list[list[str]]:
     """Query sets of K interleaved folds (image i is a query of fold i mod K), so each image is a query once."""
     return [[n for i, n in enumerate(names) if i % folds == k] for k in range(folds)]
+
+
+def kfold_localization_splits(views: Sequence[tuple[str, pycolmap.Camera, pycolmap.Rigid3d]], scene: str,
+                              image_dir: Path, work_dir: Path, folds: int,
+                              thresholds: Sequence[tuple[float, float]] = AACHEN_THRESHOLDS) -> list[Split]:
+    """K-fold splits of one posed scene (``kfold_splits``): the rest of the views are the database, whose
+    reference model is written to ``work_dir/scene/foldK/reference``; queries are "day", with GT poses."""
+    splits = []
+    for k, query_names in enumerate(kfold_splits([v[0] for v in views], folds)):
+        qset = set(query_names)
+        db = [v for v in views if v[0] not in qset]
+        ref = write_reference_model(Path(work_dir) / scene / f"fold{k}" / "reference", db)
+        splits.append(Split(name=f"{scene}/fold{k}", image_dir=Path(image_dir), reference_model=ref,
+                            db_names=[v[0] for v in db], queries=[(v[0], v[1]) for v in views if v[0] in qset],
+                            conditions={q: "day" for q in query_names},
+                            gt={v[0]: v[2] for v in views if v[0] in qset}, thresholds=thresholds))
+    return splits

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from .base import DatasetError, Split, kfold_splits, write_reference_model
+from .base import DatasetError, Split, kfold_localization_splits
 
 THRESHOLDS = ((0.01, 2.0), (0.02, 5.0), (0.2, 10.0))
 
@@ -45,15 +45,4 @@ def prepare(data_dir: Path, work_dir: Path, folds: int = 3) -> list[Split]:
     if not par:
         raise DatasetError(f"{data_dir}: no Middlebury *_par.txt here; download templeSparseRing from "
                            "vision.middlebury.edu/mview/data and unpack it there")
-    views = read_par_file(par[0])
-    names = [v[0] for v in views]
-    splits = []
-    for k, query_names in enumerate(kfold_splits(names, folds)):
-        qset = set(query_names)
-        db = [v for v in views if v[0] not in qset]
-        ref = write_reference_model(Path(work_dir) / data_dir.name / f"fold{k}" / "reference", db)
-        splits.append(Split(name=f"{data_dir.name}/fold{k}", image_dir=data_dir, reference_model=ref,
-                            db_names=[v[0] for v in db], queries=[(v[0], v[1]) for v in views if v[0] in qset],
-                            conditions={q: "day" for q in query_names},
-                            gt={v[0]: v[2] for v in views if v[0] in qset}, thresholds=THRESHOLDS))
-    return splits
+    return kfold_localization_splits(read_par_file(par[0]), data_dir.name, data_dir, work_dir, folds, THRESHOLDS)

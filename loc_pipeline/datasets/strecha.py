@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from .base import AACHEN_THRESHOLDS, DatasetError, Split, kfold_splits, write_reference_model
+from .base import DatasetError, Split, kfold_localization_splits
 
 
 def read_camera_file(path: Path, image_size: tuple[int, int] | None = None) -> tuple[pycolmap.Camera, pycolmap.Rigid3d]:
@@ -68,15 +68,5 @@ def prepare(data_dir: Path, work_dir: Path, folds: int = 3) -> list[Split]:
     """K-fold splits of every scene below ``data_dir``; reference models written under ``work_dir``."""
     splits = []
     for scene in scene_dirs(data_dir):
-        views = load_scene(scene)
-        names = [v[0] for v in views]
-        for k, query_names in enumerate(kfold_splits(names, folds)):
-            qset = set(query_names)
-            db = [v for v in views if v[0] not in qset]
-            ref = write_reference_model(Path(work_dir) / scene.name / f"fold{k}" / "reference", db)
-            queries = [(v[0], v[1]) for v in views if v[0] in qset]
-            splits.append(Split(name=f"{scene.name}/fold{k}", image_dir=scene, reference_model=ref,
-                                db_names=[v[0] for v in db], queries=queries,
-                                conditions={q: "day" for q in query_names},
-                                gt={v[0]: v[2] for v in views if v[0] in qset}, thresholds=AACHEN_THRESHOLDS))
+        splits += kfold_localization_splits(load_scene(scene), scene.name, scene, work_dir, folds)
     return splits

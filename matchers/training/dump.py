@@ -97,24 +97,18 @@ def load_colmap(images_dir: Path, model_dir: Path) -> list[View]:
 
 
 def load_kitti(seq_dir: Path) -> list[View]:
-    """KITTI odometry excerpt: ``image_l/%06d.png``, ``poses.txt`` (camera-to-world 3×4 a line), ``calib.txt`` (P0)."""
-    for f in ("poses.txt", "calib.txt", "image_l"):
-        if not (seq_dir / f).exists():
-            raise SystemExit(f"{seq_dir}: no {f} (expected a KITTI excerpt: image_l/, poses.txt, calib.txt)")
-    P0 = np.array((seq_dir / "calib.txt").read_text().split("\n")[0].split(), dtype=np.float64)
-    if P0.size != 12:
-        raise SystemExit(f"{seq_dir / 'calib.txt'}: first line must hold the 12 numbers of P0")
-    K = P0.reshape(3, 4)[:, :3]
+    """KITTI odometry excerpt (``loc_pipeline.datasets.kitti.read_excerpt``): names ``<excerpt>/%06d.png``."""
+    from loc_pipeline.datasets.base import DatasetError
+    from loc_pipeline.datasets.kitti import read_excerpt
+
+    try:
+        K, frames = read_excerpt(seq_dir)
+    except DatasetError as err:
+        raise SystemExit(str(err)) from None
     views = []
-    for i, line in enumerate(l for l in (seq_dir / "poses.txt").read_text().split("\n") if l.strip()):
-        T = np.array(line.split(), dtype=np.float64)
-        if T.size != 12:
-            raise SystemExit(f"{seq_dir / 'poses.txt'} line {i + 1}: expected 12 numbers, got {T.size}")
-        T = T.reshape(3, 4)
-        img = seq_dir / "image_l" / f"{i:06d}.png"
-        if img.exists():
-            R = T[:, :3].T
-            views.append(View(f"{seq_dir.name}/{img.name}", img, K.copy(), R, -R @ T[:, 3]))
+    for name, T in frames:
+        R = T[:, :3].T
+        views.append(View(f"{seq_dir.name}/{Path(name).name}", seq_dir / name, K.copy(), R, -R @ T[:, 3]))
     return views
 
 
