@@ -29,7 +29,7 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 import matchers
-from matchers.pruner import candidates, ransac_filter
+from matchers.pruner import PAPER_PROTOCOL, candidates, ransac_filter
 
 from . import match as match_stage
 from .io import write_pairs
@@ -194,7 +194,7 @@ def matcher_inputs(pairs: list[dict], device: torch.device) -> dict:
 
 
 def build(name: str, device: torch.device):
-    conf = {} if name == "nearest_neighbor" else {"weights": "random"}
+    conf = {} if name == "nearest_neighbor" else {"weights": "random", **PAPER_PROTOCOL}
     torch.manual_seed(0)
     return matchers.get(name)(conf).eval().to(device)
 
@@ -337,7 +337,7 @@ def bench_match_stage(names, work: Path, quick: bool, keypoints: int, batch_size
     pairs_path = write_pairs(work / "pairs.txt", pairs)
     rows = []
     for name in names:
-        conf = {"name": name} if name == "nearest_neighbor" else {"name": name, "weights": "random"}
+        conf = {"name": name} if name == "nearest_neighbor" else {"name": name, "weights": "random", **PAPER_PROTOCOL}
         best = {}
         for _ in range(repeats):
             for b in (1, batch_size):

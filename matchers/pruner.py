@@ -1,11 +1,16 @@
 """What the learned pruners (LeCoT, OANet, CNe) share behind hloc's matcher contract.
 
-Nearest-neighbour candidates (plain 1-NN by default; ratio / mutual as optional pre-filters) → coordinates
-normalized with the intrinsics ``K0``/``K1`` when given (COLMAP pixel convention, as pycolmap's
-``calibration_matrix()``), else with pseudo-intrinsics from the image size → network → inlier decision →
-optional RANSAC post-step. ``matches0`` are the kept candidates; ``matching_scores0`` a confidence in [0, 1].
-With fewer candidates than the network accepts (``net.min_points``), ``small_input`` decides: ``"none"``
-returns no matches, ``"nn"`` returns the candidates unpruned.
+Nearest-neighbour candidates → coordinates normalized with the intrinsics ``K0``/``K1`` when given (COLMAP
+pixel convention, as pycolmap's ``calibration_matrix()``), else with pseudo-intrinsics from the image size →
+network → inlier decision → optional RANSAC post-step. ``matches0`` are the kept candidates;
+``matching_scores0`` a confidence in [0, 1].
+
+The candidates are, by default, the 1-NN matches that pass Lowe's ratio test (0.8) and the mutual check: the
+network prunes what NN-ratio would keep. That is the localization protocol, measured best for it
+(``docs/results.md``). The papers' protocol feeds every 1-NN match (``ratio_threshold: null``,
+``do_mutual_check: false``, ``small_input: none``; ``configs/aachen/sift_lecot_paper.yaml``). With fewer
+candidates than the network accepts (``net.min_points``), ``small_input`` decides: ``"nn"`` returns them
+unpruned, ``"none"`` returns no matches.
 """
 from __future__ import annotations
 
@@ -23,13 +28,16 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 PRUNER_CONF = {
     "weights": "bundled",
-    "ratio_threshold": None,
-    "do_mutual_check": False,
-    "small_input": "none",
+    "ratio_threshold": 0.8,
+    "do_mutual_check": True,
+    "small_input": "nn",
     "ransac": None,
     "ransac_threshold": 1e-3,
     "amp": False,
 }
+
+PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none"}
+"""The candidate settings of the pruners' papers (every 1-NN match), as opposed to the localization default."""
 
 
 class MissingWeightsError(FileNotFoundError):

@@ -9,6 +9,7 @@ import torch
 
 from loc_pipeline import bench, match
 from loc_pipeline.io import write_pairs
+from matchers.pruner import PAPER_PROTOCOL
 from numerics import SCORE_TOL, assert_decisions_agree
 
 
@@ -70,7 +71,7 @@ def test_batched_match_stage_equals_one_pair_at_a_time(tmp_path, name):
     pairs_path = write_pairs(tmp_path / "pairs.txt", [(a, b) for i, a in enumerate(names) for b in names[i + 1:]])
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     intrinsics = {n: K for n in names[:3]}
-    conf = {"name": name} if name == "nearest_neighbor" else {"name": name, "weights": "random"}
+    conf = {"name": name} if name == "nearest_neighbor" else {"name": name, "weights": "random", **PAPER_PROTOCOL}
     stored = {}
     for batch_size in (1, 4):
         torch.manual_seed(0)

@@ -34,7 +34,7 @@ def test_shipped_configs_are_valid():
     root = Path(__file__).resolve().parents[1] / "configs"
     paths = sorted(root.rglob("*.yaml"))
     assert {p.name for p in paths} >= {"sift_nn-ratio.yaml", "sift_nn-mutual.yaml", "sift_lecot.yaml",
-                                       "sift_oanet.yaml", "sift_cne.yaml"}
+                                       "sift_oanet.yaml", "sift_cne.yaml", "sift_lecot_paper.yaml"}
     for path in paths:
         conf = config.load(path)
         assert conf["dataset"] == "aachen" and conf["extract"]["max_keypoints"] == 4096

@@ -9,7 +9,7 @@ import torch
 
 import matchers
 from matchers.base import ConfigError
-from matchers.pruner import MissingWeightsError
+from matchers.pruner import PAPER_PROTOCOL, MissingWeightsError
 from numerics import SCORE_TOL, assert_decisions_agree
 
 pytestmark = pytest.mark.numerics  # rerun under other kernels (tests/test_other_kernels.py)
@@ -30,7 +30,7 @@ def pair_data(n0, n1, batch=1, seed=0, size=(640.0, 480.0)):
 @pytest.fixture(scope="module")
 def random_models():
     torch.manual_seed(0)
-    return {name: matchers.get(name)({"weights": "random"}).eval() for name in PRUNERS}
+    return {name: matchers.get(name)({"weights": "random", **PAPER_PROTOCOL}).eval() for name in PRUNERS}
 
 
 def test_registry_has_all_matchers():
@@ -64,9 +64,21 @@ def test_small_inputs_give_valid_outputs(random_models, name, n0):
 
 
 def test_small_input_nn_fallback():
-    model = matchers.get("lecot")({"weights": "random", "small_input": "nn"}).eval()
+    model = matchers.get("lecot")({"weights": "random", **PAPER_PROTOCOL, "small_input": "nn"}).eval()
     out = model(pair_data(10, 50))
     assert (out["matches0"] > -1).all()
+
+
+def test_default_candidates_are_the_nn_ratio_matches():
+    """Default protocol: the pruner sees exactly what NN-ratio (0.8, mutual) keeps, and passes a small set on."""
+    data = pair_data(60, 60, seed=5)
+    d0, d1 = data["descriptors0"], data["descriptors1"].clone()
+    d1[:, :, :20] = torch.nn.functional.normalize(d0[:, :, :20] + 0.05 * torch.randn(1, 128, 20), dim=1)
+    data.update(descriptors1=d1)
+    nn_ratio = matchers.get("nearest_neighbor")({"ratio_threshold": 0.8, "do_mutual_check": True})(data)["matches0"]
+    assert 0 < int((nn_ratio > -1).sum()) < 32
+    out = matchers.get("lecot")({"weights": "random"}).eval()(data)
+    assert torch.equal(out["matches0"], nn_ratio)
 
 
 @pytest.mark.parametrize("name", PRUNERS)
@@ -103,7 +115,7 @@ def test_ratio_prefilter_only_keeps_candidates_that_pass():
 
 @pytest.mark.parametrize("name", PRUNERS)
 def test_ransac_post_step_runs(name):
-    model = matchers.get(name)({"weights": "random", "ransac": "opencv"}).eval()
+    model = matchers.get(name)({"weights": "random", **PAPER_PROTOCOL, "ransac": "opencv"}).eval()
     out = model(pair_data(64, 64))
     assert out["matches0"].shape == (1, 64)
 
@@ -191,7 +203,7 @@ def test_lecot_decisions_residual_logit_and_their_union():
     data = pair_data(200, 200, seed=1)
     kept = {}
     for decision in ("residual", "logit", "residual_or_logit"):
-        model = matchers.get("lecot")({"weights": "random", "decision": decision}).eval()
+        model = matchers.get("lecot")({"weights": "random", **PAPER_PROTOCOL, "decision": decision}).eval()
         torch.manual_seed(0)
         model.net.load_state_dict(matchers.get("lecot")({"weights": "random"}).net.state_dict())
         out = model(data)

@@ -1,4 +1,4 @@
-# Aachen Day-Night v1.0: SIFT + CNe pruning of plain 1-NN candidates.
+# Aachen Day-Night v1.0: SIFT + CNe pruning of the NN-ratio (0.8, mutual) matches (as sift_lecot.yaml).
 # python -m loc_pipeline.localize --config configs/aachen/sift_cne.yaml --pairs-loc datasets/aachen/pairs-query-netvlad50.txt
 dataset: aachen
 extract:
@@ -16,8 +16,9 @@ pairs:
 matcher:
   name: cne
   weights: bundled
-  ratio_threshold: null
-  do_mutual_check: false
+  ratio_threshold: 0.8
+  do_mutual_check: true
+  small_input: nn
   inlier_threshold: 0.0
   ransac: null
 triangulation:

@@ -1,4 +1,5 @@
-# Aachen Day-Night v1.0: SIFT + LeCoT pruning of plain 1-NN candidates (the LeCoT paper's protocol, Table 6).
+# Aachen Day-Night v1.0: SIFT + LeCoT pruning of the NN-ratio (0.8, mutual) matches, the localization default
+# (docs/results.md); configs/aachen/sift_lecot_paper.yaml is the LeCoT paper's protocol (Table 6, every 1-NN match).
 # python -m loc_pipeline.localize --config configs/aachen/sift_lecot.yaml --pairs-loc datasets/aachen/pairs-query-netvlad50.txt
 dataset: aachen
 extract:
@@ -16,9 +17,10 @@ pairs:
 matcher:
   name: lecot
   weights: bundled          # or an official model_best.pth
-  ratio_threshold: null     # plain 1-NN candidates, as in the paper
-  do_mutual_check: false
-  decision: residual        # the paper's rule; measured best for localization (docs/results.md); or logit, residual_or_logit
+  ratio_threshold: 0.8      # the pruner sees what NN-ratio keeps
+  do_mutual_check: true
+  small_input: nn           # fewer than 32 candidates: kept unpruned
+  decision: residual        # the paper's rule, measured best for localization (docs/results.md); or logit, residual_or_logit
   inlier_threshold: 1.0e-4  # episym to the estimated E
   ransac: null
 triangulation:

@@ -2,8 +2,12 @@
 
 ``python -m matchers.training.evaluate --model lecot oanet cne --data castle.h5`` prints one markdown row per
 method: precision/recall/F-score against ``ys < 1e-4`` and mAP5°/mAP20° with and without RANSAC, plus the
-baselines NN + RANSAC and NN-ratio(0.8) + RANSAC in the same run. ``lecot:logit`` and ``lecot:residual_or_logit``
-evaluate LeCoT with the matcher's other inlier decisions (``matchers.lecot``); plain ``lecot`` is the paper's rule.
+baselines NN + RANSAC, NN-ratio(0.8) + RANSAC and NN-ratio(0.8, mutual) + RANSAC in the same run. ``lecot:logit``
+and ``lecot:residual_or_logit`` evaluate LeCoT with the matcher's other inlier decisions (``matchers.lecot``); plain
+``lecot`` is the paper's rule. ``--candidates ratio-mutual`` feeds the networks only the correspondences that pass
+the ratio test (0.8) and the mutual check, as the localization configs' pre-filter does; recall is still counted
+against every ground-truth inlier of the 1-NN set, and a pair with fewer candidates than the network accepts keeps
+them all (the matcher's ``small_input: nn``).
 """
 from __future__ import annotations
 
@@ -21,6 +25,18 @@ from .data import read_pairs
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 MODELS = ("lecot", "oanet", "cne")
+CANDIDATES = ("nn", "ratio-mutual")
+RATIO = 0.8
+
+
+def candidate_mask(pair: dict, candidates: str = "nn") -> np.ndarray:
+    """Which 1-NN correspondences of a dump pair the pruner sees: all, or those passing ratio 0.8 and mutual."""
+    n = pair["xs"].reshape(-1, 4).shape[0]
+    if candidates == "nn":
+        return np.ones(n, bool)
+    if candidates == "ratio-mutual":
+        return (pair["ratios"].reshape(-1) < RATIO) & (pair["mutuals"].reshape(-1) > 0.5)
+    raise ValueError(f"candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
 
 
 def build_model(name: str) -> torch.nn.Module:
@@ -78,21 +94,33 @@ def predict(net: torch.nn.Module, name: str, xs: np.ndarray, decision: str = "re
 
 
 def evaluate_model(net, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
-                   rng: np.random.Generator | None = None, decision: str = "residual") -> list[dict]:
+                   rng: np.random.Generator | None = None, decision: str = "residual",
+                   candidates: str = "nn") -> list[dict]:
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC) of one network."""
     rows = []
     for p in pairs:
-        xs = p["xs"].reshape(-1, 4)
-        ys = p["ys"].reshape(-1)
-        if max_corr and len(xs) > max_corr:
-            sel = np.sort((rng or np.random.default_rng(0)).choice(len(xs), max_corr, replace=False))
-            xs, ys = xs[sel], ys[sel]
-        pr = predict(net, name, xs, decision)
-        prec, rec = metrics.precision_recall(pr["mask"], ys)
-        row = {"prec": prec, "rec": rec}
+        xs_all, ys_all = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
+        idx = np.nonzero(candidate_mask(p, candidates))[0]
+        if max_corr and len(idx) > max_corr:
+            idx = idx[np.sort((rng or np.random.default_rng(0)).choice(len(idx), max_corr, replace=False))]
+        xs, ys = xs_all[idx], ys_all[idx]
         dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
-        eq, et = metrics.eval_nondecompose(xs[:, :2], xs[:, 2:], pr["E"], dR, dt, pr["scores"], pr["ascending"])
-        row.update(err_q_noransac=eq, err_t_noransac=et)
+        if len(xs) >= net.min_points:
+            pr = predict(net, name, xs, decision)
+        else:
+            pr = {"mask": np.ones(len(xs), bool), "E": None}
+        if candidates == "nn":
+            prec, rec = metrics.precision_recall(pr["mask"], ys)
+        else:
+            tp = float(np.sum(pr["mask"] & (ys < metrics.OBJ_GEOD_TH)))
+            prec = tp / max(float(pr["mask"].sum()), 1.0)
+            rec = tp / max(float(np.sum(ys_all < metrics.OBJ_GEOD_TH)), 1.0)
+        row = {"prec": prec, "rec": rec}
+        if pr["E"] is None:
+            row.update(err_q_noransac=metrics.FAIL[0], err_t_noransac=metrics.FAIL[1])
+        else:
+            eq, et = metrics.eval_nondecompose(xs[:, :2], xs[:, 2:], pr["E"], dR, dt, pr["scores"], pr["ascending"])
+            row.update(err_q_noransac=eq, err_t_noransac=et)
         if ransac:
             m = pr.get("ransac_mask", pr["mask"])
             eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=m)
@@ -101,13 +129,16 @@ def evaluate_model(net, name: str, pairs: list[dict], ransac: bool = True, max_c
     return rows
 
 
-def evaluate_baseline(pairs: list[dict], ratio: float | None = None) -> list[dict]:
-    """NN (+ ratio test) + RANSAC rows; the mask is all correspondences or ``ratio d1/d2 < ratio``."""
+def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: bool = False) -> list[dict]:
+    """NN (+ ratio test, + mutual check) + RANSAC rows; the mask is all correspondences, those with
+    ``ratio d1/d2 < ratio``, and of those the mutual nearest neighbours."""
     rows = []
     for p in pairs:
         xs = p["xs"].reshape(-1, 4)
         ys = p["ys"].reshape(-1)
         mask = np.ones(len(xs), bool) if ratio is None else p["ratios"].reshape(-1) < ratio
+        if mutual:
+            mask &= p["mutuals"].reshape(-1) > 0.5
         prec, rec = metrics.precision_recall(mask, ys)
         eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask)
         rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et})
@@ -140,13 +171,16 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--seed", type=int, default=0, help="cv2 RNG seed for RANSAC")
     p.add_argument("--workers", type=int, default=1, help="evaluate the methods in this many processes")
+    p.add_argument("--candidates", choices=CANDIDATES, default="nn",
+                   help="what the networks see: every 1-NN correspondence (the OANet protocol) or only those that "
+                        "pass ratio 0.8 and the mutual check")
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
     jobs = [(name, a.weights[i] if a.weights else None) for i, name in enumerate(a.model)]
     if not a.no_baselines:
-        jobs += [("NN + RANSAC", None), ("NN-ratio(0.8) + RANSAC", None)]
-    spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads)
+        jobs += [("NN + RANSAC", None), ("NN-ratio(0.8) + RANSAC", None), ("NN-ratio(0.8, mutual) + RANSAC", None)]
+    spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads, a.candidates)
     if a.workers > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
@@ -167,7 +201,7 @@ def _load_pairs(path, max_pairs):
 
 def _run_job(job, spec):
     """One method (network or baseline) on the dump; returns (name, summary) or None if its weights are absent."""
-    (name, weights), (data, max_pairs, seed, ransac, threads) = job, spec
+    (name, weights), (data, max_pairs, seed, ransac, threads, candidates) = job, spec
     if threads:
         torch.set_num_threads(threads)
     pairs = _load_pairs(data, max_pairs)
@@ -176,7 +210,9 @@ def _run_job(job, spec):
     if name == "NN + RANSAC":
         rows = evaluate_baseline(pairs)
     elif name == "NN-ratio(0.8) + RANSAC":
-        rows = evaluate_baseline(pairs, 0.8)
+        rows = evaluate_baseline(pairs, RATIO)
+    elif name == "NN-ratio(0.8, mutual) + RANSAC":
+        rows = evaluate_baseline(pairs, RATIO, mutual=True)
     else:
         model, _, decision = name.partition(":")
         try:
@@ -184,7 +220,9 @@ def _run_job(job, spec):
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
-        rows = evaluate_model(net, model, pairs, ransac=ransac, decision=decision or "residual")
+        rows = evaluate_model(net, model, pairs, ransac=ransac, decision=decision or "residual", candidates=candidates)
+        if candidates != "nn":
+            name = f"{name} on NN-ratio(0.8, mutual) candidates"
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
     return label, metrics.summarize(rows)
