@@ -2,10 +2,11 @@
 
 Errors as hloc's Cambridge evaluator: e_t = ‖c_gt − c_est‖ between camera centres, e_R = the angle of
 R_gtᵀ R_est. A query without a pose (failed, or absent from the results) counts as outside every threshold
-(e_t = inf, e_R = 180°). Results are matched to ground truth by image basename, as the results format has.
+(e_t = inf, e_R = 180°). Results are matched to ground truth by name, or by basename where that is unique, as hloc's files have basenames.
 """
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
@@ -35,11 +36,17 @@ def recall(errors: np.ndarray, thresholds: Sequence[tuple[float, float]]) -> lis
 
 def evaluate(results: dict[str, pycolmap.Rigid3d], gt: dict[str, pycolmap.Rigid3d], conditions: dict[str, str],
              thresholds: Sequence[tuple[float, float]]) -> dict:
-    """Per-query errors and, per condition (and 'all'), recall at each threshold and median errors."""
+    """Per-query errors and, per condition (and 'all'), recall at each threshold and median errors.
+
+    A result is found by its full name, or by its basename (hloc writes basenames) where only one query of
+    ``gt`` has that basename.
+    """
     by_base = {name.split("/")[-1]: pose for name, pose in results.items()}
+    gt_bases = Counter(name.split("/")[-1] for name in gt)
     per_query = {}
     for name, pose_gt in gt.items():
-        est = results.get(name, by_base.get(name.split("/")[-1]))
+        base = name.split("/")[-1]
+        est = results.get(name, by_base.get(base) if gt_bases[base] == 1 else None)
         per_query[name] = pose_errors(pose_gt, est)
     summary = summarize(per_query, conditions, thresholds)
     return {"per_query": per_query, "summary": summary, "thresholds": [list(t) for t in thresholds]}

@@ -237,7 +237,14 @@ def pose_to_line(name: str, cam_from_world: pycolmap.Rigid3d) -> str:
 
 
 def write_poses(path: Path, poses: dict[str, pycolmap.Rigid3d], basename: bool = True) -> Path:
-    """hloc results: ``name qw qx qy qz tx ty tz`` (world-to-camera); ``basename`` as hloc/Aachen do."""
+    """hloc results: ``name qw qx qy qz tx ty tz`` (world-to-camera); ``basename`` as hloc/Aachen do.
+
+    Where two images share a basename (``images/0000.jpg`` and ``night/images/0000.jpg``), every name is
+    written whole, so that no pose overwrites another.
+    """
+    bases = [name.split("/")[-1] for name in poses]
+    if basename and len(set(bases)) < len(bases):
+        basename = False
     lines = [pose_to_line(name.split("/")[-1] if basename else name, pose) for name, pose in poses.items()]
     atomic_write_text(Path(path), "".join(lines))
     return Path(path)

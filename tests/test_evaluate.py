@@ -40,3 +40,16 @@ def test_recall_per_condition_and_failed_queries():
 def test_paper_thresholds_option():
     assert evaluate.resolve_thresholds("paper", [])[-1] == (1.0, 10.0)
     assert evaluate.resolve_thresholds(None, [(1, 2)]) == [(1, 2)]
+
+
+def test_shared_basenames_are_written_whole_and_never_credited_to_each_other(tmp_path):
+    from loc_pipeline.io import read_poses, write_poses
+    a, b = pose(np.eye(3), [0, 0, 0]), pose(rot_z(90.0), [5, 0, 0])
+    path = write_poses(tmp_path / "results.txt", {"images/0.jpg": a, "night/images/0.jpg": b})
+    assert set(read_poses(path)) == {"images/0.jpg", "night/images/0.jpg"}
+    assert set(read_poses(write_poses(tmp_path / "r2.txt", {"images/0.jpg": a}))) == {"0.jpg"}
+    gt = {"images/0.jpg": a, "night/images/0.jpg": b}
+    out = evaluate.evaluate({"0.jpg": a}, gt, {}, [(0.25, 2.0)])
+    assert out["per_query"]["night/images/0.jpg"] == (float("inf"), 180.0)
+    assert out["per_query"]["images/0.jpg"] == (float("inf"), 180.0)
+    assert evaluate.evaluate({"0.jpg": a}, {"images/0.jpg": a}, {}, [(0.25, 2.0)])["per_query"]["images/0.jpg"][0] == 0

@@ -17,23 +17,24 @@ def test_night_twins_have_the_day_camera_and_pose_and_rendered_pixels(tmp_path):
     split = strecha.prepare(scene, tmp_path / "derived", folds=4)[0]
     day = [q for q, _ in split.queries]
     twin = night.add_night_queries(split, tmp_path / "derived", seed=3)
-    assert [q for q, _ in twin.queries] == day + [f"night/{q}" for q in day]
-    assert all(twin.conditions[f"night/{q}"] == "night" and twin.conditions[q] == "day" for q in day)
-    q = day[0]
-    assert np.allclose(twin.gt[f"night/{q}"].matrix(), split.gt[q].matrix())
+    names = [night.night_name(q) for q in day]
+    assert [q for q, _ in twin.queries] == day + names and names[0] == "night/" + day[0].replace(".jpg", "_night.jpg")
+    assert all(twin.conditions[n] == "night" and twin.conditions[q] == "day" for q, n in zip(day, names))
+    q, n = day[0], names[0]
+    assert np.allclose(twin.gt[n].matrix(), split.gt[q].matrix())
     cams = dict(twin.queries)
-    assert cams[f"night/{q}"].params.tolist() == cams[q].params.tolist()
+    assert cams[n].params.tolist() == cams[q].params.tolist()
     root = twin.image_dir
     assert all((root / n).exists() for n in split.db_names + day)
     original = cv2.imread(str(scene / q), cv2.IMREAD_UNCHANGED)
     expected = cv2.imdecode(cv2.imencode(".jpg", night_like(original, night_seed(q, 3)),
                                          [cv2.IMWRITE_JPEG_QUALITY, 95])[1], cv2.IMREAD_UNCHANGED)
-    rendered = cv2.imread(str(root / f"night/{q}"), cv2.IMREAD_UNCHANGED)
+    rendered = cv2.imread(str(root / n), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(rendered, expected)
     assert rendered.mean() < 0.6 * original.mean()
-    stamp = (root / f"night/{q}").stat().st_mtime_ns
+    stamp = (root / n).stat().st_mtime_ns
     again = night.add_night_queries(split, tmp_path / "derived", seed=3)
-    assert (again.image_dir / f"night/{q}").stat().st_mtime_ns == stamp
+    assert (again.image_dir / n).stat().st_mtime_ns == stamp
     assert not list(root.rglob("*.partial*"))
 
 
@@ -71,4 +72,4 @@ def test_kitti_localization_with_night_queries(tmp_path):
     summary = json.loads((out / "manifest.json").read_text())["evaluation"]["summary"]["pooled"]
     assert summary["day"]["num_queries"] == summary["night"]["num_queries"] == 51
     assert summary["day"]["recall"][-1] >= 90.0
-    assert (out / "derived" / "kitti-2" / "night-queries-s5" / "night" / "image_l" / "000000.png").exists()
+    assert (out / "derived" / "kitti-2" / "night-queries-s5" / "night" / "image_l" / "000000_night.png").exists()

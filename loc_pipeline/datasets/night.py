@@ -1,6 +1,7 @@
 """Night-like copies of a split's queries, for day–night evaluation on datasets that have only day photos.
 
-Every query ``q`` gains a twin ``night/q``: the same camera and ground-truth pose, its pixels passed through
+Every query ``dir/q.jpg`` gains a twin ``night/dir/q_night.jpg`` (a basename of its own, since hloc's results
+files keep only basenames): the same camera and ground-truth pose, its pixels passed through
 the fixed transform :func:`loc_pipeline.photometric.night_like` (dark, unevenly lit, noisy), condition
 ``night``; the originals stay as ``day``. The split then reads its images from a folder under ``work_dir``
 that links to the originals and holds the rendered twins, written once per image (atomically, so a killed
@@ -21,8 +22,9 @@ PREFIX = "night/"
 
 
 def night_name(query: str) -> str:
-    """The name of a query's night-like twin."""
-    return PREFIX + query
+    """The name of a query's night-like twin: ``images/0003.jpg`` → ``night/images/0003_night.jpg``."""
+    path = Path(query)
+    return PREFIX + path.with_name(f"{path.stem}_night{path.suffix}").as_posix()
 
 
 def render(source: Path, target: Path, seed: int) -> None:

@@ -7,7 +7,8 @@ and ``lecot:residual_or_logit`` evaluate LeCoT with the matcher's other inlier d
 ``lecot`` is the paper's rule. ``--candidates ratio-mutual`` feeds the networks only the correspondences that pass
 the ratio test (0.8) and the mutual check, as the localization configs' pre-filter does; recall is still counted
 against every ground-truth inlier of the 1-NN set, and a pair with fewer candidates than the network accepts keeps
-them all (the matcher's ``small_input: nn``).
+them all (the matcher's ``small_input: nn``). ``--candidates union`` runs the networks on every 1-NN match and also keeps
+the NN-ratio (0.8, mutual) matches whatever they decide (measured, not a matcher option: ``docs/results.md``).
 """
 from __future__ import annotations
 
@@ -25,14 +26,14 @@ from .data import read_pairs
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 MODELS = ("lecot", "oanet", "cne")
-CANDIDATES = ("nn", "ratio-mutual")
+CANDIDATES = ("nn", "ratio-mutual", "union")
 RATIO = 0.8
 
 
 def candidate_mask(pair: dict, candidates: str = "nn") -> np.ndarray:
     """Which 1-NN correspondences of a dump pair the pruner sees: all, or those passing ratio 0.8 and mutual."""
     n = pair["xs"].reshape(-1, 4).shape[0]
-    if candidates == "nn":
+    if candidates in ("nn", "union"):
         return np.ones(n, bool)
     if candidates == "ratio-mutual":
         return (pair["ratios"].reshape(-1) < RATIO) & (pair["mutuals"].reshape(-1) > 0.5)
@@ -109,7 +110,10 @@ def evaluate_model(net, name: str, pairs: list[dict], ransac: bool = True, max_c
             pr = predict(net, name, xs, decision)
         else:
             pr = {"mask": np.ones(len(xs), bool), "E": None}
-        if candidates == "nn":
+        if candidates == "union":
+            also = candidate_mask(p, "ratio-mutual")[idx]
+            pr = {**pr, "mask": pr["mask"] | also, "ransac_mask": pr.get("ransac_mask", pr["mask"]) | also}
+        if candidates in ("nn", "union"):
             prec, rec = metrics.precision_recall(pr["mask"], ys)
         else:
             tp = float(np.sum(pr["mask"] & (ys < metrics.OBJ_GEOD_TH)))
@@ -172,8 +176,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="cv2 RNG seed for RANSAC")
     p.add_argument("--workers", type=int, default=1, help="evaluate the methods in this many processes")
     p.add_argument("--candidates", choices=CANDIDATES, default="nn",
-                   help="what the networks see: every 1-NN correspondence (the OANet protocol) or only those that "
-                        "pass ratio 0.8 and the mutual check")
+                   help="what the networks see: every 1-NN correspondence (nn, the OANet protocol), only those that "
+                        "pass ratio 0.8 and the mutual check (ratio-mutual), or every 1-NN correspondence with the "
+                        "ratio-mutual ones kept whatever the network says (union)")
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
@@ -221,8 +226,10 @@ def _run_job(job, spec):
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
         rows = evaluate_model(net, model, pairs, ransac=ransac, decision=decision or "residual", candidates=candidates)
-        if candidates != "nn":
+        if candidates == "ratio-mutual":
             name = f"{name} on NN-ratio(0.8, mutual) candidates"
+        elif candidates == "union":
+            name = f"{name} ∪ NN-ratio(0.8, mutual)"
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
     return label, metrics.summarize(rows)
