@@ -813,11 +813,27 @@ def pair_inputs(pair: PairData) -> dict:
 
 
 def candidates(pair: PairData) -> np.ndarray:
-    """The pruners' 1-NN candidates: (N0, 2) [index in image 0, index in image 1]."""
-    from matchers.pruner import candidates as nn_candidates
-    nn, _, _ = nn_candidates(pair.features[0]["descriptors"], pair.features[1]["descriptors"])
-    nn = nn[0].numpy()
+    """Every 1-NN match of the pair: (N0, 2) [index in image 0, index in image 1]."""
+    nn = nn_ratio_mutual(pair)[0]
     return np.stack([np.arange(len(nn)), nn], 1)
+
+
+def nn_ratio_mutual(pair: PairData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """1-NN index in image 1, Lowe's ratio and the mutual flag of every keypoint of image 0."""
+    from matchers.pruner import candidates as nn_candidates
+    nn, ratio, mutual = nn_candidates(pair.features[0]["descriptors"], pair.features[1]["descriptors"])
+    return nn[0].numpy(), ratio[0].numpy(), mutual[0].numpy()
+
+
+def pruner_candidates(model, pair: PairData) -> np.ndarray:
+    """Which 1-NN matches a pruner is given under its conf (the ratio pre-filter and the mutual check)."""
+    _, ratio, mutual = nn_ratio_mutual(pair)
+    keep = np.ones(len(ratio), bool)
+    if model.conf["ratio_threshold"]:
+        keep &= ratio <= model.conf["ratio_threshold"]
+    if model.conf["do_mutual_check"]:
+        keep &= mutual
+    return keep
 
 
 def matcher_conf(name: str, conf: Mapping | None = None) -> dict:
@@ -854,30 +870,40 @@ def run_matcher(name: str, pair: PairData, conf: Mapping | None = None) -> dict:
 
 
 def lecot_stages(model, pair: PairData) -> dict:
-    """LeCoT's survivors over the 1-NN candidates: ``masks`` for N, N/2, N/4 and the final inliers, + residuals.
+    """LeCoT's survivors over the 1-NN matches: ``masks`` for its candidates (N), N/2, N/4 and the final inliers.
 
-    Feeds the net exactly what ``matchers.lecot`` does with its default conf (every 1-NN candidate, coordinates
-    normalized with K when known), so the last mask equals the matcher's ``matches0``.
+    Feeds the net exactly what ``matchers.lecot`` does with the model's conf (its candidates, coordinates
+    normalized with K when known), so the last mask equals the matcher's ``matches0``. ``residuals`` are over
+    the candidates; a set below the net's minimum is passed on whole or dropped, as ``small_input`` says.
     """
     import torch
     from matchers.pruner import normalized_coordinates
     data = pair_inputs(pair)
     cand = candidates(pair)
+    given = np.nonzero(pruner_candidates(model, pair))[0]
+    n_all, n = len(cand), len(given)
+    label = ("NN-ratio candidates" if model.conf["ratio_threshold"] else "1-NN candidates") + f": N = {n}"
+    if n < model.net.min_points:
+        final = np.zeros(n_all, bool)
+        final[given] = model.conf["small_input"] == "nn"
+        return {"candidates": cand, "masks": [final.copy(), final], "residuals": np.zeros(n),
+                "captions": [label, f"fewer than {model.net.min_points}: small_input {model.conf['small_input']!r}"]}
     x0, _ = normalized_coordinates(data, "0")
     x1, _ = normalized_coordinates(data, "1")
-    xs = torch.cat([x0[0, torch.from_numpy(cand[:, 0])], x1[0, torch.from_numpy(cand[:, 1])]], -1)[None, None]
+    sel = torch.from_numpy(cand[given])
+    xs = torch.cat([x0[0, sel[:, 0]], x1[0, sel[:, 1]]], -1)[None, None]
     with torch.no_grad():
         out = model.net(xs)
-    n = len(cand)
-    masks = []
-    for idx in out["indices"]:
-        m = np.zeros(n, bool)
-        m[idx[0].numpy()] = True
-        masks.append(m)
+
+    def over_all(local: np.ndarray) -> np.ndarray:
+        m = np.zeros(n_all, bool)
+        m[given[local]] = True
+        return m
+    masks = [over_all(idx[0].numpy()) for idx in out["indices"]]
     residuals = out["residuals"][0].numpy()
-    final = residuals < model.conf["inlier_threshold"]
-    return {"candidates": cand, "masks": [np.ones(n, bool), *masks, final], "residuals": residuals,
-            "captions": [f"1-NN candidates: N = {n}", f"after pruning block 1: N/2 = {int(masks[0].sum())}",
+    final = over_all(np.nonzero(residuals < model.conf["inlier_threshold"])[0])
+    return {"candidates": cand, "masks": [over_all(np.arange(n)), *masks, final], "residuals": residuals,
+            "captions": [label, f"after pruning block 1: N/2 = {int(masks[0].sum())}",
                          f"after pruning block 2: N/4 = {int(masks[1].sum())}",
                          f"inliers of the estimated E (residual < {model.conf['inlier_threshold']:g}) on all N: "
                          f"{int(final.sum())}"]}
