@@ -73,3 +73,15 @@ def test_kitti_localization_with_night_queries(tmp_path):
     assert summary["day"]["num_queries"] == summary["night"]["num_queries"] == 51
     assert summary["day"]["recall"][-1] >= 90.0
     assert (out / "derived" / "kitti-2" / "night-queries-s5" / "night" / "image_l" / "000000_night.png").exists()
+
+
+def test_kitti_bad_pose_line_is_named(tmp_path):
+    (tmp_path / "image_l").mkdir()
+    cv2.imwrite(str(tmp_path / "image_l" / "000000.png"), np.zeros((8, 8), np.uint8))
+    (tmp_path / "calib.txt").write_text(" ".join(["1"] * 12) + "\n")
+    (tmp_path / "poses.txt").write_text(" ".join(["0"] * 12) + "\n1 2 3\n")
+    with pytest.raises(FileNotFoundError, match=r"poses.txt line 2: expected 12 numbers, got 3"):
+        kitti.read_excerpt(tmp_path)
+    (tmp_path / "calib.txt").unlink()
+    with pytest.raises(FileNotFoundError, match="no calib.txt"):
+        kitti.load_views(tmp_path)
