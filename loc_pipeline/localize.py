@@ -195,8 +195,9 @@ def with_night_queries(splits: list[Split], dataset: str, work_dir: Path, seed: 
         raise datasets.DatasetError(f"--night-queries: not for dataset '{dataset}' (it has night queries of its own "
                                     f"or no ground truth); use it with {', '.join(NIGHT_QUERY_DATASETS)}")
     if gt is not None:
+        poses = read_poses(gt)
         for split in splits:
-            split.gt = split.gt or read_poses(gt)
+            split.gt = split.gt or poses
     from .datasets.night import add_night_queries
     return [add_night_queries(split, work_dir, seed) for split in splits]
 

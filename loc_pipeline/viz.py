@@ -814,26 +814,15 @@ def pair_inputs(pair: PairData) -> dict:
 
 def candidates(pair: PairData) -> np.ndarray:
     """Every 1-NN match of the pair: (N0, 2) [index in image 0, index in image 1]."""
-    nn = nn_ratio_mutual(pair)[0]
-    return np.stack([np.arange(len(nn)), nn], 1)
+    return nn_candidates(pair)[0]
 
 
-def nn_ratio_mutual(pair: PairData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """1-NN index in image 1, Lowe's ratio and the mutual flag of every keypoint of image 0."""
-    from matchers.pruner import candidates as nn_candidates
-    nn, ratio, mutual = nn_candidates(pair.features[0]["descriptors"], pair.features[1]["descriptors"])
-    return nn[0].numpy(), ratio[0].numpy(), mutual[0].numpy()
-
-
-def pruner_candidates(model, pair: PairData) -> np.ndarray:
-    """Which 1-NN matches a pruner is given under its conf (the ratio pre-filter and the mutual check)."""
-    _, ratio, mutual = nn_ratio_mutual(pair)
-    keep = np.ones(len(ratio), bool)
-    if model.conf["ratio_threshold"]:
-        keep &= ratio <= model.conf["ratio_threshold"]
-    if model.conf["do_mutual_check"]:
-        keep &= mutual
-    return keep
+def nn_candidates(pair: PairData) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+    """Every 1-NN match (as ``candidates``), with Lowe's ratio and the mutual flag of each, as the pruners see them."""
+    from matchers.pruner import candidates as nn_search
+    nn, ratio, mutual = nn_search(pair.features[0]["descriptors"], pair.features[1]["descriptors"])
+    nn = nn[0].numpy()
+    return np.stack([np.arange(len(nn)), nn], 1), ratio, mutual
 
 
 def matcher_conf(name: str, conf: Mapping | None = None) -> dict:
@@ -877,16 +866,20 @@ def lecot_stages(model, pair: PairData) -> dict:
     the candidates; a set below the net's minimum is passed on whole or dropped, as ``small_input`` says.
     """
     import torch
-    from matchers.pruner import normalized_coordinates
+    from matchers.pruner import given_candidates, normalized_coordinates
     data = pair_inputs(pair)
-    cand = candidates(pair)
-    given = np.nonzero(pruner_candidates(model, pair))[0]
+    cand, ratio, mutual = nn_candidates(pair)
+    given = np.nonzero(given_candidates(ratio, mutual, model.conf)[0].numpy())[0]
     n_all, n = len(cand), len(given)
+
+    def over_all(local: np.ndarray) -> np.ndarray:
+        m = np.zeros(n_all, bool)
+        m[given[local]] = True
+        return m
     label = ("NN-ratio candidates" if model.conf["ratio_threshold"] else "1-NN candidates") + f": N = {n}"
     if n < model.net.min_points:
-        final = np.zeros(n_all, bool)
-        final[given] = model.conf["small_input"] == "nn"
-        return {"candidates": cand, "masks": [final.copy(), final], "residuals": np.zeros(n),
+        final = over_all(np.arange(n)) if model.conf["small_input"] == "nn" else np.zeros(n_all, bool)
+        return {"candidates": cand, "masks": [over_all(np.arange(n)), final], "residuals": np.zeros(n),
                 "captions": [label, f"fewer than {model.net.min_points}: small_input {model.conf['small_input']!r}"]}
     x0, _ = normalized_coordinates(data, "0")
     x1, _ = normalized_coordinates(data, "1")
@@ -894,11 +887,6 @@ def lecot_stages(model, pair: PairData) -> dict:
     xs = torch.cat([x0[0, sel[:, 0]], x1[0, sel[:, 1]]], -1)[None, None]
     with torch.no_grad():
         out = model.net(xs)
-
-    def over_all(local: np.ndarray) -> np.ndarray:
-        m = np.zeros(n_all, bool)
-        m[given[local]] = True
-        return m
     masks = [over_all(idx[0].numpy()) for idx in out["indices"]]
     residuals = out["residuals"][0].numpy()
     final = over_all(np.nonzero(residuals < model.conf["inlier_threshold"])[0])

@@ -72,6 +72,16 @@ def candidates(desc0: torch.Tensor, desc1: torch.Tensor, block: int = 1024):
     return nn, ratio, mutual
 
 
+def given_candidates(ratio: torch.Tensor, mutual: torch.Tensor, conf: dict) -> torch.Tensor:
+    """Which 1-NN candidates a pruner is given under ``conf``: its ratio pre-filter and mutual check."""
+    keep = torch.ones_like(mutual)
+    if conf["ratio_threshold"]:
+        keep &= ratio <= conf["ratio_threshold"]
+    if conf["do_mutual_check"]:
+        keep &= mutual
+    return keep
+
+
 def normalized_coordinates(data: dict, i: str):
     """Calibrated keypoints of image ``i`` ('0' or '1') and which normalization was used."""
     kpts = data[f"keypoints{i}"].float()
@@ -148,11 +158,7 @@ class PrunerMatcher(BaseModel):
         if n0 == 0 or n1 == 0:
             return result
         nn, ratio, mutual = candidates(d0, d1)
-        keep = torch.ones_like(mutual)
-        if self.conf["ratio_threshold"]:
-            keep &= ratio <= self.conf["ratio_threshold"]
-        if self.conf["do_mutual_check"]:
-            keep &= mutual
+        keep = given_candidates(ratio, mutual, self.conf)
         x0, norm = normalized_coordinates(data, "0")
         x1, _ = normalized_coordinates(data, "1")
         result["normalization"] = norm
