@@ -232,3 +232,22 @@ def test_evaluate_lecot_decisions_as_rows(tiny_dump, capsys):
     assert [r.split("|")[1].strip() for r in rows] == ["lecot", "lecot:logit", "lecot:residual_or_logit"]
     recall = [float(r.split("|")[3]) for r in rows]
     assert recall[2] >= max(recall[0], recall[1]) - 1e-9  # the union keeps at least what either keeps
+
+
+def test_ratio_mutual_candidates_restrict_training_pairs(tiny_dump, tmp_path):
+    pair = tdata.read_pairs(tiny_dump)[0]
+    keep = tdata.candidate_mask(pair, "ratio-mutual")
+    assert 0 < keep.sum() < len(keep)
+    kept = tdata.restrict(pair, keep)
+    assert kept["xs"].shape == (1, int(keep.sum()), 4) and kept["ys"].shape == (int(keep.sum()), 1)
+    assert np.all(kept["ratios"] <= tdata.RATIO) and np.all(kept["mutuals"] > 0.5)
+    np.testing.assert_array_equal(kept["xs"][0], pair["xs"].reshape(-1, 4)[keep])
+    ds = tdata.CorrespondenceDataset(tiny_dump, candidates="ratio-mutual", min_corr=int(keep.sum()))
+    assert 0 < len(ds) <= 8 and all(len(ds[i]["xs"]) >= keep.sum() for i in range(len(ds)))
+    summary = _train("lecot", tiny_dump, tmp_path / "rm", 3, ["--candidates", "ratio-mutual", "--min-corr", "32"])
+    assert summary["iterations"] == 3
+
+
+def test_candidates_leaving_no_pair_name_the_file(tiny_dump, tmp_path):
+    with pytest.raises(SystemExit, match="tiny.h5.*100000"):
+        _train("lecot", tiny_dump, tmp_path / "none", 2, ["--candidates", "ratio-mutual", "--min-corr", "100000"])

@@ -102,6 +102,21 @@ def read_pairs(path: str | Path) -> list[dict]:
         return [read_pair(f, i) for i in range(len(f["xs"]))]
 
 
+CANDIDATES = ("nn", "ratio-mutual", "union")
+RATIO = 0.8
+
+
+def candidate_mask(pair: dict, candidates: str = "nn") -> np.ndarray:
+    """Which 1-NN correspondences of a dump pair a pruner sees: all (``nn``, ``union``), or those with Lowe's
+    ratio d1/d2 <= 0.8 that are mutual nearest neighbours (``ratio-mutual``, the matcher's default pre-filter)."""
+    n = pair["xs"].reshape(-1, 4).shape[0]
+    if candidates in ("nn", "union"):
+        return np.ones(n, bool)
+    if candidates == "ratio-mutual":
+        return (pair["ratios"].reshape(-1) <= RATIO) & (pair["mutuals"].reshape(-1) > 0.5)
+    raise ValueError(f"candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
+
+
 GRID = np.stack(np.meshgrid(np.arange(-1, 1, 0.1), np.arange(-1, 1, 0.1)), -1).reshape(-1, 2)
 
 
@@ -118,14 +133,33 @@ def virtual_correspondences(E: np.ndarray) -> np.ndarray:
     return virt.astype(np.float32)
 
 
-class CorrespondenceDataset(torch.utils.data.Dataset):
-    """Pairs of an OANet hdf5 dump, loaded into memory; optional virtual correspondences per item."""
+def restrict(pair: dict, keep: np.ndarray) -> dict:
+    """A dump pair with only the correspondences ``keep`` (a boolean mask over its 1-NN set)."""
+    n = pair["xs"].reshape(-1, 4).shape[0]
+    out = dict(pair)
+    out["xs"] = pair["xs"].reshape(n, 4)[keep][None]
+    out["ys"] = pair["ys"].reshape(n, -1)[keep]
+    out["ratios"] = pair["ratios"].reshape(n)[keep]
+    out["mutuals"] = pair["mutuals"].reshape(n)[keep]
+    return out
 
-    def __init__(self, path: str | Path, virtual: bool = True, max_pairs: int | None = None):
+
+class CorrespondenceDataset(torch.utils.data.Dataset):
+    """Pairs of an OANet hdf5 dump, loaded into memory; optional virtual correspondences per item.
+
+    ``candidates="ratio-mutual"`` keeps only the correspondences the localization matcher gives a pruner, and pairs
+    left with fewer than ``min_corr`` are dropped.
+    """
+
+    def __init__(self, path: str | Path, virtual: bool = True, max_pairs: int | None = None,
+                 candidates: str = "nn", min_corr: int = 0):
         self.path = Path(path)
         self.pairs = read_pairs(self.path)
         if max_pairs is not None:
             self.pairs = self.pairs[:max_pairs]
+        if candidates != "nn":
+            self.pairs = [restrict(p, candidate_mask(p, candidates)) for p in self.pairs]
+        self.pairs = [p for p in self.pairs if p["xs"].reshape(-1, 4).shape[0] >= min_corr]
         self.virtual = virtual
 
     def __len__(self) -> int:

@@ -22,22 +22,10 @@ import numpy as np
 import torch
 
 from . import metrics
-from .data import read_pairs
+from .data import CANDIDATES, RATIO, candidate_mask, read_pairs
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 MODELS = ("lecot", "oanet", "cne")
-CANDIDATES = ("nn", "ratio-mutual", "union")
-RATIO = 0.8
-
-
-def candidate_mask(pair: dict, candidates: str = "nn") -> np.ndarray:
-    """Which 1-NN correspondences of a dump pair the pruner sees: all, or those passing ratio 0.8 and mutual."""
-    n = pair["xs"].reshape(-1, 4).shape[0]
-    if candidates in ("nn", "union"):
-        return np.ones(n, bool)
-    if candidates == "ratio-mutual":
-        return (pair["ratios"].reshape(-1) < RATIO) & (pair["mutuals"].reshape(-1) > 0.5)
-    raise ValueError(f"candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
 
 
 def build_model(name: str) -> torch.nn.Module:
@@ -140,7 +128,7 @@ def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: boo
     for p in pairs:
         xs = p["xs"].reshape(-1, 4)
         ys = p["ys"].reshape(-1)
-        mask = np.ones(len(xs), bool) if ratio is None else p["ratios"].reshape(-1) < ratio
+        mask = np.ones(len(xs), bool) if ratio is None else p["ratios"].reshape(-1) <= ratio
         if mutual:
             mask &= p["mutuals"].reshape(-1) > 0.5
         prec, rec = metrics.precision_recall(mask, ys)

@@ -89,7 +89,8 @@ def _to(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device) for k, v in batch.items()}
 
 
-def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bool = False) -> dict:
+def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bool = False,
+             candidates: str = "nn") -> dict:
     """mAP without RANSAC (the released criterion), with RANSAC when asked, and P/R/F on the validation pairs."""
     was = net.training
     net.eval()
@@ -97,7 +98,8 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bo
     cpu = dev.type != "cpu"
     if cpu:
         net.cpu()
-    rows = evaluate_model(net, name, pairs, ransac=ransac, max_corr=max_corr, rng=np.random.default_rng(0))
+    rows = evaluate_model(net, name, pairs, ransac=ransac, max_corr=max_corr, rng=np.random.default_rng(0),
+                          candidates=candidates)
     if cpu:
         net.to(dev)
     net.train(was)
@@ -134,6 +136,11 @@ def parse_args(argv=None):
     p.add_argument("--iters", type=int, required=True)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--num-corr", type=int, default=None, help="subsample every pair to at most this many")
+    p.add_argument("--candidates", choices=["nn", "ratio-mutual"], default="nn",
+                   help="train and validate on every 1-NN correspondence (the papers) or only on those passing ratio "
+                        "0.8 and the mutual check (what the localization matcher gives a pruner)")
+    p.add_argument("--min-corr", type=int, default=None,
+                   help="drop training pairs with fewer correspondences (default: the network's minimum, x2)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--amp", action="store_true",
                    help="mixed precision: CUDA fp16 autocast with a GradScaler; CPU bf16 autocast (needs bf16 units)")
@@ -180,10 +187,15 @@ def train(a) -> dict:
     rng = np.random.default_rng(a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
 
-    datasets = [CorrespondenceDataset(f, virtual=a.model != "cne") for f in a.train]
+    net = build_model(a.model).to(device)
+    min_corr = a.min_corr if a.min_corr is not None else 2 * getattr(net, "min_points", 1)
+    datasets = [CorrespondenceDataset(f, virtual=a.model != "cne", candidates=a.candidates, min_corr=min_corr)
+                for f in a.train]
+    for f, ds in zip(a.train, datasets):
+        if len(ds) == 0:
+            raise SystemExit(f"--train {f}: no pair has {min_corr} or more correspondences with --candidates "
+                             f"{a.candidates} (lower --min-corr or drop the file)")
     index = [(d, i) for d, ds in enumerate(datasets) for i in range(len(ds))]
-    if len(index) == 0:
-        raise SystemExit("training set is empty")
     probs = None
     if a.train_weights:
         if len(a.train_weights) != len(datasets):
@@ -193,8 +205,6 @@ def train(a) -> dict:
     val_pairs = read_pairs(a.val) if a.val else []
     if a.val_pairs and len(val_pairs) > a.val_pairs:
         val_pairs = val_pairs[:: math.ceil(len(val_pairs) / a.val_pairs)]
-
-    net = build_model(a.model).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=a.lr, weight_decay=0)
     sched = Schedule(a.schedule or ("released" if a.model == "lecot" else "constant"), a.lr, a.iters,
                      scale=not a.no_scale_schedule)
@@ -247,7 +257,8 @@ def train(a) -> dict:
         nonlocal best, best_f
         if not val_pairs:
             return
-        m = validate(net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac")
+        m = validate(net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac",
+                     candidates=a.candidates)
         row = {"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": it_done, "lr": sched.lr(it_done - 1),
                "elapsed_s": round(time.time() - t0, 1),
                "val_mAP5": m["mAP5_noransac"], "val_mAP20": m["mAP20_noransac"], "val_precision": m["precision"],
