@@ -889,12 +889,11 @@ def lecot_stages(model, pair: PairData) -> dict:
         out = model.net(xs)
     masks = [over_all(idx[0].numpy()) for idx in out["indices"]]
     residuals = out["residuals"][0].numpy()
-    final = over_all(np.nonzero(residuals < model.conf["inlier_threshold"])[0])
+    final = over_all(np.nonzero(model.decide(out)[0][0].numpy())[0])
     return {"candidates": cand, "masks": [over_all(np.arange(n)), *masks, final], "residuals": residuals,
             "captions": [label, f"after pruning block 1: N/2 = {int(masks[0].sum())}",
                          f"after pruning block 2: N/4 = {int(masks[1].sum())}",
-                         f"inliers of the estimated E (residual < {model.conf['inlier_threshold']:g}) on all N: "
-                         f"{int(final.sum())}"]}
+                         f"kept by the {model.conf['decision']} rule on all N: {int(final.sum())}"]}
 
 
 def precision_recall(kept: np.ndarray, gt_inlier: np.ndarray) -> tuple[float, float]:

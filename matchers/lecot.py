@@ -14,15 +14,16 @@ DECISIONS = ("residual", "logit", "residual_or_logit")
 class LeCoT(PrunerMatcher):
     """LeCoT's inlier decision, ``decision``:
 
-    - ``residual`` (the paper's rule, default): symmetric epipolar distance to the estimated E below
+    - ``residual`` (the paper's rule): symmetric epipolar distance to the estimated E below
       ``inlier_threshold`` (official 1e-4). A wrong E discards every candidate of the pair.
     - ``logit``: the first block's refined logit over all N candidates above 0, independent of E.
-    - ``residual_or_logit``: either, so a pair with a wrong E keeps what the network trusts.
+    - ``residual_or_logit`` (default): either, so a pair with a wrong E keeps what the network trusts. Chosen on
+      the NN-ratio candidates on held-out KITTI-2 (``docs/results.md``, sixth session).
 
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
     """
 
-    default_conf = {**PRUNER_CONF, "inlier_threshold": 1e-4, "decision": "residual"}
+    default_conf = {**PRUNER_CONF, "inlier_threshold": 1e-4, "decision": "residual_or_logit"}
     weights_name = "lecot"
 
     def _init(self, conf):

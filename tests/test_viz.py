@@ -242,3 +242,32 @@ def test_save_plots_writes_the_standard_figures(tiny_run):
         assert p.parent == tiny_run
         img = np.asarray(Image.open(p).convert("L"), np.float64)
         assert img.var() > 50
+
+
+def _synthetic_pair(n: int, n_true: int, seed: int = 0) -> "viz.PairData":
+    """n keypoints per image; the first n_true descriptors of image 1 are noisy copies of image 0's."""
+    import torch
+    rng = np.random.default_rng(seed)
+    d0 = rng.normal(size=(128, n)).astype(np.float32)
+    d1 = rng.normal(size=(128, n)).astype(np.float32)
+    d1[:, :n_true] = d0[:, :n_true] + 0.1 * rng.normal(size=(128, n_true))
+    feats = []
+    for d in (d0, d1):
+        kp = rng.uniform([0, 0], [640, 480], size=(n, 2)).astype(np.float32)
+        feats.append({"keypoints": torch.from_numpy(kp)[None],
+                      "descriptors": torch.from_numpy(d / np.linalg.norm(d, axis=0))[None],
+                      "scores": torch.ones(1, n), "image_size": torch.tensor([[640, 480]])})
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    return viz.PairData(("a.jpg", "b.jpg"), (image(0), image(1)), tuple(feats), (K, K), (None, None))
+
+
+@pytest.mark.parametrize("conf", [{}, {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none",
+                                       "decision": "residual"}], ids=["default", "paper"])
+@pytest.mark.parametrize("n_true", [200, 20], ids=["pruned", "small-input"])
+def test_lecot_stages_final_mask_is_the_matchers_decision(conf, n_true):
+    pair = _synthetic_pair(300, n_true)
+    run = viz.run_matcher("lecot", pair, {"weights": "bundled", **conf})
+    stages = viz.lecot_stages(run["model"], pair)
+    np.testing.assert_array_equal(stages["masks"][-1], run["kept"])
+    if conf:
+        assert stages["masks"][0].sum() == 300

@@ -20,7 +20,7 @@ matcher:
   ratio_threshold: 0.8      # the pruner sees what NN-ratio keeps
   do_mutual_check: true
   small_input: nn           # fewer than 32 candidates: kept unpruned
-  decision: residual        # the paper's rule, measured best for localization (docs/results.md); or logit, residual_or_logit
+  decision: residual_or_logit  # residual to E below 1e-4 or first-block logit > 0, chosen on KITTI-2 (docs/results.md)
   inlier_threshold: 1.0e-4  # episym to the estimated E
   ransac: null
 triangulation:
