@@ -1,0 +1,241 @@
+"""One image pair with its ground truth: what each matcher keeps, LeCoT stage by stage, and precision/recall
+against the GT epipolar error; the helpers the notebooks call."""
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Mapping, Sequence
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from .figures import GT_INLIER_PX, read_image
+from .tables import plot_table
+
+if TYPE_CHECKING:
+    import torch
+
+
+@dataclass
+class PairData:
+    """Two images, their features (hloc convention) and, where known, intrinsics (COLMAP) and GT poses."""
+
+    names: tuple[str, str]
+    images: tuple[np.ndarray, np.ndarray]
+    features: tuple[dict, dict]
+    K: tuple[np.ndarray | None, np.ndarray | None]
+    poses: tuple[object | None, object | None]
+
+    @property
+    def keypoints(self) -> tuple[np.ndarray, np.ndarray]:
+        return (self.features[0]["keypoints"][0].numpy().astype(np.float64),
+                self.features[1]["keypoints"][0].numpy().astype(np.float64))
+
+    @property
+    def has_gt(self) -> bool:
+        return all(p is not None for p in self.poses) and all(k is not None for k in self.K)
+
+
+def split_cameras(split) -> dict[str, tuple[np.ndarray, object | None]]:
+    """``{image: (K, cam_from_world or None)}`` for the database (reference model) and the queries (GT)."""
+    import pycolmap
+    rec = pycolmap.Reconstruction(str(split.reference_model))
+    out = {im.name: (rec.cameras[im.camera_id].calibration_matrix(), im.cam_from_world())
+           for im in rec.images.values()}
+    gt = {n.split("/")[-1]: p for n, p in (split.gt or {}).items()}
+    for name, cam in split.queries:
+        out[name] = (cam.calibration_matrix(), gt.get(name.split("/")[-1]))
+    return out
+
+
+def load_pair(split, name0: str, name1: str, features: Path) -> PairData:
+    """A pair of a dataset split with features read from ``features`` (extract them first)."""
+    from ..match import FeatureCache
+    cams = split_cameras(split)
+    cache = FeatureCache(features)
+    try:
+        feats = (cache(name0), cache(name1))
+    finally:
+        cache.close()
+    return PairData(names=(name0, name1),
+                    images=(read_image(split.image_dir / name0), read_image(split.image_dir / name1)),
+                    features=feats, K=(cams.get(name0, (None,))[0], cams.get(name1, (None,))[0]),
+                    poses=(cams.get(name0, (None, None))[1], cams.get(name1, (None, None))[1]))
+
+
+def epipolar_error_px(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarray, pose0, pose1) -> np.ndarray:
+    """Symmetric epipolar distance (px, the larger of the two point-to-line distances) under the GT poses.
+
+    ``kp0``/``kp1`` are (M, 2) matched keypoints in hloc's convention, ``K`` in COLMAP's, poses cam_from_world;
+    the same measure the triangulation stage thresholds (``max_epipolar_error``).
+    """
+    rel = pose1 * pose0.inverse()
+    t = np.asarray(rel.translation, np.float64)
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K1).T @ tx @ rel.rotation.matrix() @ np.linalg.inv(K0)
+    x0 = np.concatenate([np.asarray(kp0, np.float64).reshape(-1, 2) + 0.5, np.ones((len(kp0), 1))], 1)
+    x1 = np.concatenate([np.asarray(kp1, np.float64).reshape(-1, 2) + 0.5, np.ones((len(kp1), 1))], 1)
+    l1 = x0 @ F.T
+    l0 = x1 @ F
+    num = np.abs(np.sum(x1 * l1, 1))
+    d1 = num / np.maximum(np.linalg.norm(l1[:, :2], axis=1), 1e-12)
+    d0 = num / np.maximum(np.linalg.norm(l0[:, :2], axis=1), 1e-12)
+    return np.maximum(d0, d1)
+
+
+def pair_inputs(pair: PairData) -> dict:
+    from ..match import pair_inputs as build
+    return build(pair.features[0], pair.features[1], pair.K[0], pair.K[1])
+
+
+def candidates(pair: PairData) -> np.ndarray:
+    """Every 1-NN match of the pair: (N0, 2) [index in image 0, index in image 1]."""
+    return nn_candidates(pair)[0]
+
+
+def nn_candidates(pair: PairData) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+    """Every 1-NN match (as ``candidates``), with Lowe's ratio and the mutual flag of each, as the pruners see them."""
+    from matchers.pruner import candidates as nn_search
+    nn, ratio, mutual = nn_search(pair.features[0]["descriptors"], pair.features[1]["descriptors"])
+    nn = nn[0].numpy()
+    return np.stack([np.arange(len(nn)), nn], 1), ratio, mutual
+
+
+def matcher_conf(name: str, conf: Mapping | None = None) -> dict:
+    """A matcher conf using the bundled weights of a pruner when present, else ``weights: random`` + a warning."""
+    from matchers.pruner import WEIGHTS_DIR
+    conf = dict(conf or {})
+    if name in ("lecot", "oanet", "cne") and "weights" not in conf:
+        if (WEIGHTS_DIR / f"{name}.pth").exists():
+            conf["weights"] = "bundled"
+        else:
+            warnings.warn(f"{name}: no bundled weights at {WEIGHTS_DIR / (name + '.pth')}; running UNTRAINED "
+                          "(weights: random) — what it keeps below is meaningless", stacklevel=2)
+            conf["weights"] = "random"
+    return conf
+
+
+def run_matcher(name: str, pair: PairData, conf: Mapping | None = None) -> dict:
+    """Run a registered matcher on the pair.
+
+    Returns ``matches`` (M, 2), ``scores`` (M,), ``scores0`` (N0,), ``kept`` (which 1-NN candidates it kept),
+    ``weights`` ('bundled', 'random', a path or None) and the ``model``.
+    """
+    import matchers
+    import torch
+    model = matchers.get(name)(matcher_conf(name, conf)).eval()
+    with torch.no_grad():
+        pred = model(pair_inputs(pair))
+    m0 = pred["matches0"][0].numpy()
+    s0 = pred["matching_scores0"][0].numpy()
+    idx = np.nonzero(m0 > -1)[0]
+    cand = candidates(pair)
+    return {"matches": np.stack([idx, m0[idx]], 1), "scores": s0[idx], "scores0": s0, "model": model,
+            "kept": m0[cand[:, 0]] == cand[:, 1], "weights": model.conf.get("weights")}
+
+
+def lecot_stages(model, pair: PairData) -> dict:
+    """LeCoT's survivors over the 1-NN matches: ``masks`` for its candidates (N), N/2, N/4 and the final inliers.
+
+    Feeds the net exactly what ``matchers.lecot`` does with the model's conf (its candidates, coordinates
+    normalized with K when known), so the last mask equals the matcher's ``matches0``. ``residuals`` are over
+    the candidates; a set below the net's minimum is passed on whole or dropped, as ``small_input`` says.
+    """
+    import torch
+    from matchers.pruner import given_candidates, normalized_coordinates
+    data = pair_inputs(pair)
+    cand, ratio, mutual = nn_candidates(pair)
+    given = np.nonzero(given_candidates(ratio, mutual, model.conf)[0].numpy())[0]
+    n_all, n = len(cand), len(given)
+
+    def over_all(local: np.ndarray) -> np.ndarray:
+        m = np.zeros(n_all, bool)
+        m[given[local]] = True
+        return m
+    label = ("NN-ratio candidates" if model.conf["ratio_threshold"] else "1-NN candidates") + f": N = {n}"
+    if n < model.net.min_points:
+        final = over_all(np.arange(n)) if model.conf["small_input"] == "nn" else np.zeros(n_all, bool)
+        return {"candidates": cand, "masks": [over_all(np.arange(n)), final], "residuals": np.zeros(n),
+                "captions": [label, f"fewer than {model.net.min_points}: small_input {model.conf['small_input']!r}"]}
+    x0, _ = normalized_coordinates(data, "0")
+    x1, _ = normalized_coordinates(data, "1")
+    sel = torch.from_numpy(cand[given])
+    xs = torch.cat([x0[0, sel[:, 0]], x1[0, sel[:, 1]]], -1)[None, None]
+    with torch.no_grad():
+        out = model.net(xs)
+    masks = [over_all(idx[0].numpy()) for idx in out["indices"]]
+    residuals = out["residuals"][0].numpy()
+    final = over_all(np.nonzero(model.decide(out)[0][0].numpy())[0])
+    return {"candidates": cand, "masks": [over_all(np.arange(n)), *masks, final], "residuals": residuals,
+            "captions": [label, f"after pruning block 1: N/2 = {int(masks[0].sum())}",
+                         f"after pruning block 2: N/4 = {int(masks[1].sum())}",
+                         f"kept by the {model.conf['decision']} rule on all N: {int(final.sum())}"]}
+
+
+def precision_recall(kept: np.ndarray, gt_inlier: np.ndarray) -> tuple[float, float]:
+    """Precision (share of kept that are GT inliers) and recall (share of GT inliers kept), in [0, 1]."""
+    kept, gt_inlier = np.asarray(kept, bool), np.asarray(gt_inlier, bool)
+    tp = float(np.sum(kept & gt_inlier))
+    return tp / max(float(kept.sum()), 1.0), tp / max(float(gt_inlier.sum()), 1.0)
+
+
+def pair_precision_recall_table(rows: Sequence[tuple[str, np.ndarray, np.ndarray]], num_gt: int,
+                                threshold_px: float = GT_INLIER_PX, *, title: str | None = None) -> Figure:
+    """Per matcher (``(name, kept mask over candidates, GT-inlier mask)``): kept, precision, recall, as a table."""
+    table = []
+    for name, kept, gt in rows:
+        p, r = precision_recall(kept, gt)
+        table.append([name, str(int(np.sum(kept))), f"{100 * p:.1f}", f"{100 * r:.1f}"])
+    return plot_table(["matcher", "kept matches", "precision (%)", "recall (%)"], table,
+                      title=title or "What each matcher keeps, against the ground truth",
+                      note=f"GT inlier: symmetric epipolar distance < {threshold_px:g} px under the GT poses "
+                           f"({num_gt} of the 1-NN candidates); recall is relative to the 1-NN candidates")
+
+
+def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot", "oanet", "cne"),
+                     weights: Mapping[str, Path] | None = None, max_pairs: int | None = None,
+                     baselines: bool = True, seed: int = 0,
+                     checkpoints: Mapping[str, tuple[str, Path]] | None = None) -> tuple[list[tuple[str, dict]], int]:
+    """``matchers.training.evaluate`` as data: ``([(method, summary)], number of pairs)``; missing weights skipped.
+
+    ``checkpoints`` adds rows ``{label: (model name, checkpoint path)}``, e.g. a training run's model_best.pth.
+    """
+    import cv2
+    from matchers.training import evaluate as tev, metrics
+    from matchers.training.data import read_pairs
+    pairs = read_pairs(data)[:max_pairs] if max_pairs else read_pairs(data)
+    results = []
+    for name in models:
+        path = (weights or {}).get(name) or tev.WEIGHTS_DIR / f"{name}.pth"
+        if not Path(path).exists():
+            warnings.warn(f"{name}: no weights at {path}; left out of the table", stacklevel=2)
+            continue
+        cv2.setRNGSeed(seed)
+        results.append((name, metrics.summarize(tev.evaluate_model(tev.load_model(name, path), name, pairs))))
+    for label, (name, path) in (checkpoints or {}).items():
+        cv2.setRNGSeed(seed)
+        results.append((label, metrics.summarize(tev.evaluate_model(tev.load_model(name, path), name, pairs))))
+    if baselines:
+        cv2.setRNGSeed(seed)
+        results.append(("NN + RANSAC", metrics.summarize(tev.evaluate_baseline(pairs))))
+        cv2.setRNGSeed(seed)
+        results.append(("NN-ratio(0.8) + RANSAC", metrics.summarize(tev.evaluate_baseline(pairs, 0.8))))
+    return results, len(pairs)
+
+
+def default_pair(root: Path) -> tuple[str, str]:
+    """The first day query of a synthetic scene and the database image it was placed next to (scene.json)."""
+    info = json.loads((Path(root) / "scene.json").read_text())
+    query = sorted(info["query_overlap"])[0]
+    return query, info["query_overlap"][query]["anchor"]
+
+
+def localize_args(matcher: str, data_dir: Path, outputs: Path, extra: Sequence[str] = ()) -> list[str]:
+    """CLI arguments to localize the synthetic scene with ``matcher`` (pruners untrained, with a warning,
+    when their bundled weights are missing)."""
+    argv = ["--dataset", "synthetic", "--data-dir", str(data_dir), "--outputs", str(outputs), "--matcher", matcher]
+    if matcher_conf(matcher).get("weights") == "random":
+        argv += ["--set", "matcher.weights=random"]
+    return argv + list(extra)
