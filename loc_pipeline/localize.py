@@ -69,10 +69,6 @@ def check_device(device: str) -> None:
                                          "(use --set device=cpu)")
 
 
-def matcher_tag(conf: dict) -> str:
-    return f"{conf['matcher']['name']}-{config_hash(conf['matcher'])[:8]}"
-
-
 def feature_tag(conf: dict) -> str:
     e = conf["extract"]
     return f"feats-sift-n{e['max_keypoints']}-r{e['resize_max']}-{config_hash(e)[:8]}"
@@ -120,7 +116,7 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
     out.mkdir(parents=True, exist_ok=True)
     scene = split.extra.get("scene", split.name.split("/")[0])
     features = root / scene / f"{feature_tag(conf)}.h5" if scene != split.name else out / f"{feature_tag(conf)}.h5"
-    tag = matcher_tag(conf)
+    tag = match.matcher_tag(conf["matcher"])
 
     def timed(stage, fn, *args, **kwargs):
         key = f"{split.name}/{stage}" if split.name else stage

@@ -23,7 +23,7 @@ import matchers
 from . import faults
 from .h5store import H5Writer
 from .progress import RateEstimate
-from .io import FormatError, list_h5_names, names_to_pair, names_to_pair_old, open_h5, read_pairs
+from .io import FormatError, config_hash, list_h5_names, names_to_pair, names_to_pair_old, open_h5, read_pairs
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -120,6 +120,20 @@ def batch_pairs(pairs: list[tuple[str, str]], cache: FeatureCache, intrinsics: d
     return [group[i:i + batch_size] for group in buckets.values() for i in range(0, len(group), batch_size)]
 
 
+def matcher_identity(conf: dict) -> dict:
+    """The matcher conf (``{'name': ..., **params}``) plus, for a pruner, the digest of the weights it loads:
+    what a matches file's name and provenance record, so that new weights never reuse old matches."""
+    from matchers.pruner import BUNDLED, weights_sha256
+    params = {k: v for k, v in conf.items() if k != "name"}
+    digest = weights_sha256(conf["name"], params) if conf["name"] in BUNDLED else None
+    return {**conf, "weights_sha256": digest} if digest else dict(conf)
+
+
+def matcher_tag(conf: dict) -> str:
+    """``<name>-<hash>`` of ``matcher_identity``: the part of a matches file name that says who made it."""
+    return f"{conf['name']}-{config_hash(matcher_identity(conf))[:8]}"
+
+
 def check_names(pairs: list[tuple[str, str]], feature_names: set[str], pairs_path: Path, features: Path) -> None:
     missing = sorted({n for p in pairs for n in p if n not in feature_names})
     if missing:
@@ -143,7 +157,8 @@ def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overw
     if not pairs:
         raise PairsError(f"{pairs_path}: no pairs to match (empty file?)")
     check_names(pairs, set(list_h5_names(features)), Path(pairs_path), Path(features))
-    writer = H5Writer(matches_path, {"matcher": {"name": name, **model.conf}}, "matches", overwrite=overwrite)
+    writer = H5Writer(matches_path, {"matcher": matcher_identity({"name": name, **model.conf})}, "matches",
+                      overwrite=overwrite)
     todo = [p for p in pairs if not stored_pair_keys(writer.done, *p)]
     n_matches = 0
     if executor is not None and executor["name"] == "ray" and todo:

@@ -224,7 +224,7 @@ def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None
                      features or outputs / f"features-{config_hash(extract_conf)[:8]}.h5", names, overwrite,
                      executor=conf["executor"])
     pairs_path = timed("pairs", make_pairs, names, outputs / "pairs-sfm.txt", pairs_method, overlap, pairs_file)
-    tag = f"{conf['matcher']['name']}-{config_hash(conf['matcher'])[:8]}"
+    tag = match.matcher_tag(conf["matcher"])
     matches = timed("match", match.main, conf["matcher"], pairs_path, features, outputs / f"matches-sfm-{tag}.h5",
                     overwrite, None, conf["device"], conf["match"]["batch_size"], conf["executor"])
     sfm = outputs / "sfm"

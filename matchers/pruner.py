@@ -10,10 +10,13 @@ network prunes what NN-ratio would keep. That is the localization protocol, meas
 (``docs/results.md``). The papers' protocol feeds every 1-NN match (``ratio_threshold: null``,
 ``do_mutual_check: false``, ``small_input: none``; ``configs/aachen/sift_lecot_paper.yaml``). With fewer
 candidates than the network accepts (``net.min_points``), ``small_input`` decides: ``"nn"`` returns them
-unpruned, ``"none"`` returns no matches.
+unpruned, ``"none"`` returns no matches. ``weights: bundled`` loads the file selected for the kind of
+candidates the conf gives (``BUNDLED``).
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 from pathlib import Path
 
 import cv2
@@ -35,6 +38,53 @@ PRUNER_CONF = {
     "ransac_threshold": 1e-3,
     "amp": False,
 }
+
+BUNDLED = {
+    "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth"},
+    "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet.pth"},
+    "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth"},
+}
+"""The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given a
+pre-filtered set (the localization default), ``nn`` where it sees every 1-NN match (the papers). A network whose
+weights won on both (model cards in ``matchers/weights/``) has one file for both."""
+
+
+def candidate_kind(conf: dict) -> str:
+    """``ratio-mutual`` when the conf pre-filters the candidates (ratio test or mutual check), else ``nn``."""
+    return "ratio-mutual" if conf.get("ratio_threshold") or conf.get("do_mutual_check") else "nn"
+
+
+def bundled_weights(name: str, candidates: str = "ratio-mutual") -> Path:
+    """Path of the bundled weights of ``name`` selected for ``candidates`` (``ratio-mutual`` or ``nn``)."""
+    return WEIGHTS_DIR / BUNDLED[name][candidates]
+
+
+def resolve_weights(name: str, conf: dict) -> Path | None:
+    """The weights file a pruner conf loads (``bundled`` resolved by its candidates); None for ``random``."""
+    conf = {**PRUNER_CONF, **conf}
+    if conf["weights"] == "random":
+        return None
+    return bundled_weights(name, candidate_kind(conf)) if conf["weights"] == "bundled" else Path(conf["weights"])
+
+
+@functools.lru_cache(maxsize=16)
+def _file_sha256(path: str, size: int, mtime_ns: int) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+def weights_sha256(name: str, conf: dict) -> str | None:
+    """A digest of the weights a pruner conf loads, so that outputs made with other weights (a changed bundled
+    file, another checkpoint at the same path) are never taken for these; None for random or absent weights."""
+    path = resolve_weights(name, conf)
+    if path is None or not path.exists():
+        return None
+    st = path.stat()
+    return _file_sha256(str(path.resolve()), st.st_size, st.st_mtime_ns)
+
 
 PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none"}
 """The candidate settings of the pruners' papers (every 1-NN match), as opposed to the localization default."""
@@ -126,7 +176,7 @@ class PrunerMatcher(BaseModel):
         weights = conf["weights"]
         if weights == "random":
             return
-        path = WEIGHTS_DIR / f"{self.weights_name}.pth" if weights == "bundled" else Path(weights)
+        path = resolve_weights(self.weights_name, conf)
         if not path.exists():
             raise MissingWeightsError(
                 f"{self.weights_name}: no weights at {path}; set '{self.weights_name}.weights' to a checkpoint "

@@ -213,3 +213,30 @@ def test_lecot_decisions_residual_logit_and_their_union():
     assert (kept["residual_or_logit"] == (kept["residual"] | kept["logit"])).all()
     with pytest.raises(ConfigError, match="decision"):
         matchers.get("lecot")({"weights": "random", "decision": "vote"})
+
+
+def test_matches_of_other_weights_are_never_reused(tmp_path):
+    """The matches file's tag and provenance carry a digest of the weights, so replacing a checkpoint (or an
+    updated bundled file) gives new matches, not the old ones."""
+    import shutil
+
+    from loc_pipeline.match import matcher_identity, matcher_tag
+    from matchers.pruner import bundled_weights
+    ckpt = tmp_path / "cne.pth"
+    shutil.copy(bundled_weights("cne", "ratio-mutual"), ckpt)
+    conf = {"name": "cne", "weights": str(ckpt)}
+    before, ident = matcher_tag(conf), matcher_identity(conf)
+    assert len(ident["weights_sha256"]) == 16
+    shutil.copy(bundled_weights("cne", "nn"), ckpt)
+    assert matcher_tag(conf) != before and matcher_identity(conf) != ident
+    assert matcher_tag({"name": "nearest_neighbor", "ratio_threshold": 0.8}) == matcher_tag(
+        {"name": "nearest_neighbor", "ratio_threshold": 0.8})
+    assert "weights_sha256" not in matcher_identity({"name": "cne", "weights": "random"})
+
+
+def test_bundled_weights_follow_the_candidates():
+    from matchers.pruner import PAPER_PROTOCOL, bundled_weights
+    pre = matchers.get("cne")({"weights": "bundled"})
+    paper = matchers.get("cne")({"weights": "bundled", **PAPER_PROTOCOL})
+    assert pre.weights_path == str(bundled_weights("cne", "ratio-mutual"))
+    assert paper.weights_path == str(bundled_weights("cne", "nn")) != pre.weights_path

@@ -105,13 +105,14 @@ def nn_candidates(pair: PairData) -> tuple[np.ndarray, torch.Tensor, torch.Tenso
 
 def matcher_conf(name: str, conf: Mapping | None = None) -> dict:
     """A matcher conf using the bundled weights of a pruner when present, else ``weights: random`` + a warning."""
-    from matchers.pruner import WEIGHTS_DIR
+    from matchers.pruner import PRUNER_CONF, bundled_weights, candidate_kind
     conf = dict(conf or {})
     if name in ("lecot", "oanet", "cne") and "weights" not in conf:
-        if (WEIGHTS_DIR / f"{name}.pth").exists():
+        path = bundled_weights(name, candidate_kind({**PRUNER_CONF, **conf}))
+        if path.exists():
             conf["weights"] = "bundled"
         else:
-            warnings.warn(f"{name}: no bundled weights at {WEIGHTS_DIR / (name + '.pth')}; running UNTRAINED "
+            warnings.warn(f"{name}: no bundled weights at {path}; running UNTRAINED "
                           "(weights: random) — what it keeps below is meaningless", stacklevel=2)
             conf["weights"] = "random"
     return conf
@@ -203,12 +204,13 @@ def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot", "oanet", "cne
     ``checkpoints`` adds rows ``{label: (model name, checkpoint path)}``, e.g. a training run's model_best.pth.
     """
     import cv2
+    from matchers.pruner import bundled_weights
     from matchers.training import evaluate as tev, metrics
     from matchers.training.data import read_pairs
     pairs = read_pairs(data)[:max_pairs] if max_pairs else read_pairs(data)
     results = []
     for name in models:
-        path = (weights or {}).get(name) or tev.WEIGHTS_DIR / f"{name}.pth"
+        path = (weights or {}).get(name) or bundled_weights(name, "nn")
         if not Path(path).exists():
             warnings.warn(f"{name}: no weights at {path}; left out of the table", stacklevel=2)
             continue

@@ -24,7 +24,6 @@ import torch
 from . import metrics
 from .data import CANDIDATES, RATIO, candidate_mask, read_pairs
 
-WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 MODELS = ("lecot", "oanet", "cne")
 
 
@@ -41,9 +40,10 @@ def build_model(name: str) -> torch.nn.Module:
     raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
 
 
-def load_model(name: str, weights: str | Path | None = None) -> torch.nn.Module:
-    """Load bundled fp16 weights (``matchers/weights/<name>.pth``) or a training checkpoint, as float32."""
-    path = Path(weights) if weights else WEIGHTS_DIR / f"{name}.pth"
+def load_model(name: str, weights: str | Path | None = None, candidates: str = "nn") -> torch.nn.Module:
+    """Load a training checkpoint, or the bundled fp16 weights selected for ``candidates``, as float32."""
+    from matchers.pruner import bundled_weights
+    path = Path(weights) if weights else bundled_weights(name, "ratio-mutual" if candidates == "ratio-mutual" else "nn")
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else ckpt
     state = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in state.items()}
@@ -209,7 +209,7 @@ def _run_job(job, spec):
     else:
         model, _, decision = name.partition(":")
         try:
-            net = load_model(model, weights)
+            net = load_model(model, weights, candidates)
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
