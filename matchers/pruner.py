@@ -41,7 +41,7 @@ PRUNER_CONF = {
 
 BUNDLED = {
     "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth"},
-    "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet.pth"},
+    "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth"},
     "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth"},
 }
 """The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given a
