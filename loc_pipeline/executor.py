@@ -210,6 +210,15 @@ def extract_chunk(writer_args: dict, key: str, names: list[str], threads: int, k
 _MODELS: dict[str, object] = {}
 
 
+def check_weights(name: str, conf: dict, expected: str | None) -> None:
+    """Refuse to match on a worker whose weights file differs from the one the driver recorded."""
+    from matchers.pruner import BUNDLED, resolve_weights, weights_sha256
+    found = weights_sha256(name, conf) if name in BUNDLED else None
+    if found != expected:
+        raise RuntimeError(f"match ({name}): the weights at {resolve_weights(name, conf)} on this worker have digest "
+                           f"{found}, the driver recorded {expected}; give every machine the same weights file")
+
+
 def _model(conf: dict, device: str):
     """The matcher of ``conf``, built once per worker process (Ray reuses its workers)."""
     import matchers
@@ -233,6 +242,7 @@ def match_chunk(writer_args: dict, key: str, pairs: list[list[str]], threads: in
     todo = [(a, b) for a, b in pairs if not stored_pair_keys(writer.done, a, b)]
     intrinsics = kwargs["intrinsics"]
     model = _model(kwargs["conf"], device)
+    check_weights(kwargs["conf"]["name"], model.conf, writer_args["config"]["matcher"].get("weights_sha256"))
     cache = FeatureCache(kwargs["features"])
     try:
         return match_into(writer, model, todo, cache, intrinsics, device, kwargs["batch_size"],

@@ -121,12 +121,13 @@ def batch_pairs(pairs: list[tuple[str, str]], cache: FeatureCache, intrinsics: d
 
 
 def matcher_identity(conf: dict) -> dict:
-    """The matcher conf (``{'name': ..., **params}``) plus, for a pruner, the digest of the weights it loads:
-    what a matches file's name and provenance record, so that new weights never reuse old matches."""
+    """The matcher conf (``{'name': ..., **params}``) with its defaults filled in plus, for a pruner, the digest of
+    the weights it loads: what a matches file's name and provenance record, so that a changed default or new
+    weights never reuse old matches."""
     from matchers.pruner import BUNDLED, weights_sha256
-    params = {k: v for k, v in conf.items() if k != "name"}
+    params = {**matchers.get(conf["name"]).default_conf, **{k: v for k, v in conf.items() if k != "name"}}
     digest = weights_sha256(conf["name"], params) if conf["name"] in BUNDLED else None
-    return {**conf, "weights_sha256": digest} if digest else dict(conf)
+    return {"name": conf["name"], **params, **({"weights_sha256": digest} if digest else {})}
 
 
 def matcher_tag(conf: dict) -> str:

@@ -68,7 +68,7 @@ def resolve_weights(name: str, conf: dict) -> Path | None:
 
 
 @functools.lru_cache(maxsize=16)
-def _file_sha256(path: str, size: int, mtime_ns: int) -> str:
+def _file_sha256(path: str, size: int, mtime_ns: int, ctime_ns: int, inode: int) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -83,7 +83,7 @@ def weights_sha256(name: str, conf: dict) -> str | None:
     if path is None or not path.exists():
         return None
     st = path.stat()
-    return _file_sha256(str(path.resolve()), st.st_size, st.st_mtime_ns)
+    return _file_sha256(str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino)
 
 
 PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none"}

@@ -232,6 +232,18 @@ def test_matches_of_other_weights_are_never_reused(tmp_path):
     assert matcher_tag({"name": "nearest_neighbor", "ratio_threshold": 0.8}) == matcher_tag(
         {"name": "nearest_neighbor", "ratio_threshold": 0.8})
     assert "weights_sha256" not in matcher_identity({"name": "cne", "weights": "random"})
+    assert matcher_tag({"name": "lecot"}) == matcher_tag({"name": "lecot", "decision": "residual_or_logit"})
+    assert matcher_tag({"name": "lecot"}) != matcher_tag({"name": "lecot", "decision": "residual"})
+
+
+def test_a_worker_with_other_weights_refuses_to_match(tmp_path):
+    from loc_pipeline.executor import check_weights
+    from loc_pipeline.match import matcher_identity
+    conf = {"name": "cne", "weights": "bundled"}
+    check_weights("cne", conf, matcher_identity(conf)["weights_sha256"])
+    with pytest.raises(RuntimeError, match="cne.pth on this worker have digest .* the driver recorded 0000"):
+        check_weights("cne", conf, "0000")
+    check_weights("nearest_neighbor", {}, None)
 
 
 def test_bundled_weights_follow_the_candidates():

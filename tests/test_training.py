@@ -251,3 +251,8 @@ def test_ratio_mutual_candidates_restrict_training_pairs(tiny_dump, tmp_path):
 def test_candidates_leaving_no_pair_name_the_file(tiny_dump, tmp_path):
     with pytest.raises(SystemExit, match="tiny.h5.*100000"):
         _train("lecot", tiny_dump, tmp_path / "none", 2, ["--candidates", "ratio-mutual", "--min-corr", "100000"])
+
+
+def test_min_corr_below_the_networks_minimum_is_refused(tiny_dump, tmp_path):
+    with pytest.raises(SystemExit, match="--min-corr 8: lecot needs at least 32"):
+        _train("lecot", tiny_dump, tmp_path / "few", 2, ["--candidates", "ratio-mutual", "--min-corr", "8"])

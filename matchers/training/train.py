@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from matchers.lecot import LeCoT
+
 from . import metrics
 from .data import CorrespondenceDataset, collate, read_pairs
 from .evaluate import build_model, evaluate_model, load_model
@@ -90,7 +92,7 @@ def _to(batch: dict, device: torch.device) -> dict:
 
 
 def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bool = False,
-             candidates: str = "nn") -> dict:
+             candidates: str = "nn", decision: str = "residual") -> dict:
     """mAP without RANSAC (the released criterion), with RANSAC when asked, and P/R/F on the validation pairs."""
     was = net.training
     net.eval()
@@ -99,7 +101,7 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bo
     if cpu:
         net.cpu()
     rows = evaluate_model(net, name, pairs, ransac=ransac, max_corr=max_corr, rng=np.random.default_rng(0),
-                          candidates=candidates)
+                          candidates=candidates, decision=decision)
     if cpu:
         net.to(dev)
     net.train(was)
@@ -141,6 +143,8 @@ def parse_args(argv=None):
                         "0.8 and the mutual check (what the localization matcher gives a pruner)")
     p.add_argument("--min-corr", type=int, default=None,
                    help="drop training pairs with fewer correspondences (default: the network's minimum, x2)")
+    p.add_argument("--val-decision", choices=["residual", "logit", "residual_or_logit"], default=None,
+                   help="LeCoT's inlier decision during validation (default: the matcher's default decision)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--amp", action="store_true",
                    help="mixed precision: CUDA fp16 autocast with a GradScaler; CPU bf16 autocast (needs bf16 units)")
@@ -188,7 +192,10 @@ def train(a) -> dict:
     a.out.mkdir(parents=True, exist_ok=True)
 
     net = build_model(a.model).to(device)
-    min_corr = a.min_corr if a.min_corr is not None else 2 * getattr(net, "min_points", 1)
+    min_points = getattr(net, "min_points", 1)
+    if a.min_corr is not None and a.min_corr < min_points:
+        raise SystemExit(f"--min-corr {a.min_corr}: {a.model} needs at least {min_points} correspondences per pair")
+    min_corr = a.min_corr if a.min_corr is not None else 2 * min_points
     datasets = [CorrespondenceDataset(f, virtual=a.model != "cne", candidates=a.candidates, min_corr=min_corr)
                 for f in a.train]
     for f, ds in zip(a.train, datasets):
@@ -202,6 +209,7 @@ def train(a) -> dict:
             raise SystemExit("give one --train-weights value per --train file")
         probs = np.array([a.train_weights[d] / len(datasets[d]) for d, _ in index])
         probs = probs / probs.sum()
+    val_decision = a.val_decision or LeCoT.default_conf["decision"]
     val_pairs = read_pairs(a.val) if a.val else []
     if a.val_pairs and len(val_pairs) > a.val_pairs:
         val_pairs = val_pairs[:: math.ceil(len(val_pairs) / a.val_pairs)]
@@ -258,7 +266,7 @@ def train(a) -> dict:
         if not val_pairs:
             return
         m = validate(net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac",
-                     candidates=a.candidates)
+                     candidates=a.candidates, decision=val_decision)
         row = {"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": it_done, "lr": sched.lr(it_done - 1),
                "elapsed_s": round(time.time() - t0, 1),
                "val_mAP5": m["mAP5_noransac"], "val_mAP20": m["mAP20_noransac"], "val_precision": m["precision"],
