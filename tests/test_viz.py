@@ -269,5 +269,6 @@ def test_lecot_stages_final_mask_is_the_matchers_decision(conf, n_true):
     run = viz.run_matcher("lecot", pair, {"weights": "bundled", **conf})
     stages = viz.lecot_stages(run["model"], pair)
     np.testing.assert_array_equal(stages["masks"][-1], run["kept"])
+    assert len(stages["masks"]) == (2 if n_true == 20 and not conf else 4)  # given, [N/2, N/4,] kept
     if conf:
         assert stages["masks"][0].sum() == 300

@@ -144,7 +144,8 @@ def parse_args(argv=None):
     p.add_argument("--min-corr", type=int, default=None,
                    help="drop training pairs with fewer correspondences (default: the network's minimum, x2)")
     p.add_argument("--val-decision", choices=["residual", "logit", "residual_or_logit"], default=None,
-                   help="LeCoT's inlier decision during validation (default: the matcher's default decision)")
+                   help="LeCoT's inlier decision during validation (default: the paper's residual rule with --candidates "
+                        "nn, as every earlier period; the matcher's default decision with ratio-mutual)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--amp", action="store_true",
                    help="mixed precision: CUDA fp16 autocast with a GradScaler; CPU bf16 autocast (needs bf16 units)")
@@ -209,7 +210,7 @@ def train(a) -> dict:
             raise SystemExit("give one --train-weights value per --train file")
         probs = np.array([a.train_weights[d] / len(datasets[d]) for d, _ in index])
         probs = probs / probs.sum()
-    val_decision = a.val_decision or LeCoT.default_conf["decision"]
+    val_decision = a.val_decision or ("residual" if a.candidates == "nn" else LeCoT.default_conf["decision"])
     val_pairs = read_pairs(a.val) if a.val else []
     if a.val_pairs and len(val_pairs) > a.val_pairs:
         val_pairs = val_pairs[:: math.ceil(len(val_pairs) / a.val_pairs)]
