@@ -14,7 +14,8 @@ import yaml
 import matchers
 from matchers.base import ConfigError, merge_strict
 
-from . import executor, extract, localization, retrieval, triangulate
+from . import extract, localization, retrieval, triangulate
+from .runtime import executor
 
 DEFAULTS: dict[str, Any] = {
     "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},

@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 import pycolmap
 
-from .io import atomic_write_text, read_poses
+from .formats.io import atomic_write_text, read_poses
 
 
 def pose_errors(gt: pycolmap.Rigid3d, est: pycolmap.Rigid3d | None) -> tuple[float, float]:

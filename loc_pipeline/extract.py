@@ -16,9 +16,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from . import faults
-from .h5store import H5Writer
-from .progress import RateEstimate
+from .formats.images import ImageError, list_images, read_gray
+from .runtime import executor as executor_mod, faults
+from .formats.h5store import H5Writer
+from .runtime.progress import RateEstimate
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -39,45 +40,6 @@ centred at (50, 40) comes back at (50.24, 40.24) at every octave). Subtracted he
 
 FEATURES_FORMAT = 2
 """Bumped when extraction changes its output for the same config, so older files are refused, not mixed."""
-
-IMAGE_GLOBS = ("*.jpg", "*.jpeg", "*.png", "*.JPG", "*.JPEG", "*.PNG")
-
-
-class ImageError(ValueError):
-    """An image that cannot be read (missing, zero bytes, truncated, not an image)."""
-
-
-def list_images(image_dir: Path) -> list[str]:
-    """Every image below ``image_dir``, as POSIX paths relative to it, sorted."""
-    names = {p.relative_to(image_dir).as_posix() for g in IMAGE_GLOBS for p in Path(image_dir).rglob(g)}
-    return sorted(names)
-
-
-def read_gray(path: Path) -> np.ndarray:
-    """Grayscale uint8 image, EXIF orientation ignored (as hloc); ImageError naming the file otherwise."""
-    path = Path(path)
-    if not path.exists():
-        raise ImageError(f"{path}: image not found")
-    if path.stat().st_size == 0:
-        raise ImageError(f"{path}: empty file (0 bytes)")
-    if is_truncated(path):
-        raise ImageError(f"{path}: truncated image file (no end-of-image marker)")
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
-    if image is None or image.size == 0:
-        raise ImageError(f"{path}: not a readable image (corrupt or truncated?)")
-    return image
-
-
-def is_truncated(path: Path) -> bool:
-    """JPEG without its end marker or PNG without IEND: OpenCV would decode the rest as grey, silently."""
-    suffix = path.suffix.lower()
-    if suffix not in (".jpg", ".jpeg", ".png"):
-        return False
-    with open(path, "rb") as f:
-        f.seek(max(0, path.stat().st_size - 1024))
-        tail = f.read()
-    return (b"\xff\xd9" not in tail) if suffix in (".jpg", ".jpeg") else (b"IEND" not in tail)
-
 
 def sift_features(image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
     """SIFT on a grayscale uint8 image; keypoints returned in that image's pixels (hloc convention)."""
@@ -149,9 +111,8 @@ def main(conf: dict, image_dir: Path, feature_path: Path, image_list: Sequence[s
     todo = [n for n in dict.fromkeys(names) if n not in writer.done]
     label = "extract" if backend == "opencv" else f"extract ({backend})"
     if executor is not None and executor["name"] == "ray" and todo:
-        from . import executor as executor_mod
         results = executor_mod.map_chunks(
-            executor_mod.extract_chunk, todo, executor["chunk_images"], writer, executor, label, "img",
+            extract_chunk, todo, executor["chunk_images"], writer, executor, label, "img",
             image_dir=image_dir, conf=conf, skip_unreadable=skip_unreadable,
             detector=detector)
         skipped = [n for r in results for n in r["skipped"]]
@@ -195,6 +156,15 @@ def extract_into(writer: H5Writer, todo: Sequence[str], image_dir: Path, conf: d
         writer.add(name, feats, {"keypoints": {"uncertainty": 1.0}})
         faults.checkpoint("extract", writer.added)
     return skipped, empty
+
+
+def extract_chunk(writer: H5Writer, names: list[str], image_dir: Path, conf: dict, skip_unreadable: bool,
+                  detector: Callable[[dict], Callable[[np.ndarray], dict]] | None) -> dict:
+    """One chunk of images for the executor: their features added to ``writer`` (skips what it holds already)."""
+    todo = [n for n in names if n not in writer.done]
+    detect = detector(conf) if detector is not None and todo else None
+    skipped, empty = extract_into(writer, todo, Path(image_dir), conf, skip_unreadable, detect, progress=False)
+    return {"skipped": skipped, "empty": empty}
 
 
 def _cli() -> None:

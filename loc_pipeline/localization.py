@@ -17,8 +17,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import faults
-from .io import atomic_write_text, get_keypoints, get_matches, open_h5, parse_retrieval, write_poses
+from .runtime import faults
+from .formats.io import atomic_write_text, get_keypoints, get_matches, open_h5, parse_retrieval, write_poses
 
 logger = logging.getLogger("loc_pipeline")
 

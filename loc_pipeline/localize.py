@@ -7,6 +7,7 @@ resolved config, versions, stage timings and peak memory, evaluation). Every sta
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import platform
 import sys
@@ -16,11 +17,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import (__version__, config as config_mod, datasets, evaluate, executor, extract, localization, lock, match,
-               pairs, retrieval, triangulate)
+from . import (__version__, config as config_mod, datasets, evaluate, extract, localization, match, pairs, reconstruct,
+               retrieval, triangulate)
+from .runtime import executor, lock
 from .datasets.base import Split
-from .progress import PeakMemory
-from .io import atomic_write_json, atomic_write_text, config_hash, read_poses, write_query_list
+from .runtime.progress import PeakMemory
+from .formats.io import atomic_write_json, atomic_write_text, config_hash, read_poses, write_query_list
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -46,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--folds", type=int, default=3, help="strecha / middlebury / kitti: number of query folds")
     p.add_argument("--night-queries", type=int, default=None, metavar="SEED",
                    help="strecha / middlebury / kitti / custom with --gt: add a night-like copy of every query "
-                        "(dark, uneven light, noise; loc_pipeline.photometric), scored as 'night'")
+                        "(dark, uneven light, noise; loc_pipeline.datasets.photometric), scored as 'night'")
     p.add_argument("--images", type=Path, help="custom: image folder")
     p.add_argument("--reference", type=Path, help="custom: COLMAP model of the database images")
     p.add_argument("--queries", type=Path, help="custom: query list with intrinsics")
@@ -211,8 +213,9 @@ def run(args: argparse.Namespace) -> dict:
 def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) -> dict:
     """The whole job on the output folder ``out``, which this process holds (``lock.hold``)."""
     options = {"seed": args.seed, "folds": args.folds, "images": args.images, "reference": args.reference,
-               "config": conf,
-               "features": out / f"{feature_tag(conf)}.h5" if conf["extract"]["backend"] == "opencv" else None,
+               "build_reference": functools.partial(
+                   reconstruct.reference_from_photos, config=conf,
+                   features=out / f"{feature_tag(conf)}.h5" if conf["extract"]["backend"] == "opencv" else None),
                "queries": args.queries, "gt": args.gt, "pairs_db": args.pairs_db,
                "pairs_loc": args.pairs_loc or conf["pairs"]["loc"]["file"]}
     start = time.perf_counter()

@@ -9,6 +9,7 @@ the same as one pair at a time.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
@@ -20,10 +21,11 @@ from tqdm import tqdm
 
 import matchers
 
-from . import faults
-from .h5store import H5Writer
-from .progress import RateEstimate
-from .io import FormatError, config_hash, list_h5_names, names_to_pair, names_to_pair_old, open_h5, read_pairs
+from .runtime import executor as executor_mod, faults
+from .formats.h5store import H5Writer
+from .runtime.progress import RateEstimate
+from .formats.io import (FormatError, config_hash, list_h5_names, names_to_pair, names_to_pair_old, open_h5, read_pairs,
+                         unique_pairs)
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -32,16 +34,8 @@ class PairsError(ValueError):
     """A pairs file that cannot be matched: empty, or naming images absent from the features."""
 
 
-def unique_pairs(pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
-    """Pairs without self-pairs, duplicates and reversed duplicates, in first-seen order."""
-    seen: set[tuple[str, str]] = set()
-    out = []
-    for a, b in pairs:
-        if a == b or (a, b) in seen or (b, a) in seen:
-            continue
-        seen.add((a, b))
-        out.append((a, b))
-    return out
+class WeightsMismatchError(RuntimeError):
+    """A worker whose weights file is not the one the driver recorded in the matches file."""
 
 
 def stored_pair_keys(done: set[str], a: str, b: str) -> bool:
@@ -163,11 +157,10 @@ def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overw
     todo = [p for p in pairs if not stored_pair_keys(writer.done, *p)]
     n_matches = 0
     if executor is not None and executor["name"] == "ray" and todo:
-        from . import executor as executor_mod
         results = executor_mod.map_chunks(
-            executor_mod.match_chunk, todo, executor["chunk_pairs"], writer, executor, f"match ({name})", "pair",
-            conf={"name": name, **conf}, features=Path(features), intrinsics=intrinsics, device=device,
-            batch_size=batch_size)
+            match_chunk, todo, executor["chunk_pairs"], writer, executor, f"match ({name})", "pair",
+            conf={"name": name, **conf}, features=Path(features), intrinsics=intrinsics,
+            device="cuda" if executor["num_gpus"] else device, batch_size=batch_size)
         n_matches = sum(results)
     else:
         model = model.to(device)
@@ -247,6 +240,43 @@ def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writ
         if written is not None:
             n_matches += written.result()
     return n_matches
+
+
+_MODELS: dict[str, torch.nn.Module] = {}
+
+
+def _worker_model(conf: dict, device: str) -> torch.nn.Module:
+    """The matcher of ``conf``, built once per worker process (Ray reuses its workers)."""
+    key = json.dumps(conf, sort_keys=True, default=str) + device
+    if key not in _MODELS:
+        params = dict(conf)
+        name = params.pop("name")
+        _MODELS.clear()
+        _MODELS[key] = matchers.get(name)(params).eval().to(device)
+    return _MODELS[key]
+
+
+def check_weights(name: str, conf: dict, expected: str | None) -> None:
+    """Refuse to match on a worker whose weights file differs from the one the driver recorded."""
+    from matchers.pruner import BUNDLED, resolve_weights, weights_sha256
+    found = weights_sha256(name, conf) if name in BUNDLED else None
+    if found != expected:
+        raise WeightsMismatchError(
+            f"match ({name}): the weights at {resolve_weights(name, conf)} on this worker have digest {found}, the "
+            f"driver recorded {expected}; give every machine the same weights file")
+
+
+def match_chunk(writer: H5Writer, pairs: list[list[str]], conf: dict, features: Path, intrinsics: dict | None,
+                device: str, batch_size: int) -> int:
+    """One chunk of pairs for the executor: their matches added to ``writer``; returns the number of matches."""
+    todo = [(a, b) for a, b in pairs if not stored_pair_keys(writer.done, a, b)]
+    model = _worker_model(conf, device)
+    check_weights(conf["name"], model.conf, writer.config["matcher"].get("weights_sha256"))
+    cache = FeatureCache(features)
+    try:
+        return match_into(writer, model, todo, cache, intrinsics, device, batch_size, conf["name"], progress=False)
+    finally:
+        cache.close()
 
 
 def _cli() -> None:

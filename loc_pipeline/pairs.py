@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 import pycolmap
 
-from .io import read_pairs, write_pairs
+from .formats.io import read_pairs, write_pairs
 
 logger = logging.getLogger("loc_pipeline")
 

@@ -29,9 +29,11 @@ import cv2
 import numpy as np
 import pycolmap
 
-from . import config as config_mod, executor, extract, faults, lock, match
-from .io import atomic_write_json, config_hash, get_keypoints, get_matches, read_pairs, write_pairs
-from .match import unique_pairs
+from . import config as config_mod, extract, match
+from .runtime import executor, faults, lock
+from .formats.images import ImageError, list_images
+from .formats.io import (atomic_write_json, config_hash, get_keypoints, get_matches, read_pairs, read_query_list,
+                         unique_pairs, write_pairs)
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -111,7 +113,7 @@ def _check_model(model: str, num_params: int, where: str) -> None:
 def image_size(path: Path) -> tuple[int, int]:
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise extract.ImageError(f"{path}: not a readable image")
+        raise ImageError(f"{path}: not a readable image")
     return image.shape[1], image.shape[0]
 
 
@@ -207,7 +209,7 @@ def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None
     image_dir, outputs = Path(image_dir), Path(outputs)
     if not image_dir.is_dir():
         raise FileNotFoundError(f"--images {image_dir}: not a folder")
-    names = sorted(names) if names is not None else extract.list_images(image_dir)
+    names = sorted(names) if names is not None else list_images(image_dir)
     if len(names) < 3:
         raise ReconstructionError(f"{image_dir}: {len(names)} image(s); a reconstruction needs at least 3")
     outputs.mkdir(parents=True, exist_ok=True)
@@ -318,6 +320,23 @@ def build_parser() -> argparse.ArgumentParser:
     executor.add_arguments(p)
     p.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def reference_from_photos(images: Path, queries: Path, work_dir: Path, config: dict | None = None,
+                          features: Path | None = None) -> Path:
+    """Reconstruct the database images (all images that are not queries) into ``work_dir/reference/sfm``.
+
+    The map is built with the run's features (extracted into ``features``, the run's own file, when given, so
+    that localization does not extract them again) and the default NN-ratio matcher, so that a pruner under
+    test is compared on the same map as the baseline.
+    """
+    query_names = {name for name, _ in read_query_list(queries)}
+    db_names = [n for n in list_images(images) if n not in query_names]
+    conf = config_mod.load()
+    if config:
+        conf.update(extract=config["extract"], device=config["device"], match=config["match"])
+    manifest = run(images, work_dir / "reference", conf, names=db_names, features=features)
+    return Path(manifest["sfm"])
 
 
 def main(argv: list[str] | None = None) -> int:

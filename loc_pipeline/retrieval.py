@@ -39,9 +39,9 @@ from tqdm import tqdm
 
 from matchers.nearest_neighbor import descriptor_similarity, find_nn, mutual_check
 
-from .extract import read_gray
-from .h5store import H5Writer
-from .io import config_hash, open_h5, read_features, write_pairs
+from .formats.images import read_gray
+from .formats.h5store import H5Writer
+from .formats.io import config_hash, open_h5, read_features, write_pairs
 
 logger = logging.getLogger("loc_pipeline")
 

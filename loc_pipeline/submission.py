@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 
 from .datasets.base import Split
-from .io import atomic_write_text, parse_retrieval, pose_to_line, read_poses
+from .formats.io import atomic_write_text, parse_retrieval, pose_to_line, read_poses
 
 FALLBACKS = ("identity", "retrieval")
 

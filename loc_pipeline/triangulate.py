@@ -15,9 +15,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import faults
-from .io import get_keypoints, get_matches, read_pairs
-from .match import unique_pairs
+from .runtime import faults
+from .formats.io import get_keypoints, get_matches, read_pairs, unique_pairs
 
 logger = logging.getLogger("loc_pipeline")
 

@@ -14,7 +14,7 @@ import pytest
 from loc_pipeline import submission
 from loc_pipeline.datasets import aachen, layout, nvm
 from loc_pipeline.datasets.base import AACHEN_THRESHOLDS, DatasetError
-from loc_pipeline.io import read_pairs, read_poses
+from loc_pipeline.formats.io import read_pairs, read_poses
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT.parent / "shared" / "data" / "aachen_sample"

@@ -7,7 +7,7 @@ import pytest
 from loc_pipeline import extract, match
 from loc_pipeline.datasets import custom
 from loc_pipeline.datasets.base import DatasetError
-from loc_pipeline.io import FormatError, list_h5_names, read_query_list, write_pairs
+from loc_pipeline.formats.io import FormatError, list_h5_names, read_query_list, write_pairs
 
 
 def features_file(path, names, n=40, nan_in=None):

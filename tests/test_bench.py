@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from loc_pipeline import bench, match
-from loc_pipeline.io import write_pairs
+from loc_pipeline import match
+from loc_pipeline.bench import kernels as bench
+from loc_pipeline.formats.io import write_pairs
 from matchers.pruner import PAPER_PROTOCOL
 from numerics import SCORE_TOL, assert_decisions_agree
 
@@ -21,11 +22,10 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-def test_quick_writes_json_and_markdown_outside_docs(tmp_path):
-    before = bench.DOCS.read_bytes() if bench.DOCS.exists() else None
-    docs = tmp_path / "benchmarks.md"
-    docs.write_text("# Benchmarks\n")
-    assert bench.main(["--quick", "--out", str(tmp_path / "out"), "--docs", str(docs)]) == 0
+def test_quick_writes_json_and_markdown_only_to_out(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert bench.main(["--quick", "--out", str(tmp_path / "out")]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     result = json.loads((tmp_path / "out" / "bench.json").read_text())
     assert {r["matcher"] for r in result["matchers"]} == set(bench.MATCHERS)
     assert all(r["n"] == 64 and r["single"]["ms_per_pair"] > 0 and r["single"]["gflop_per_pair"] > 0
@@ -39,8 +39,6 @@ def test_quick_writes_json_and_markdown_outside_docs(tmp_path):
     assert result["gemm"]["best_flops"] > 0 and result["machine"]["threads"] == 1
     text = (tmp_path / "out" / "bench.md").read_text()
     assert "| lecot | 64 |" in text and "--quick" in text and "GFLOP/s" in text
-    assert docs.read_text() == "# Benchmarks\n\n" + text
-    assert (bench.DOCS.read_bytes() if bench.DOCS.exists() else None) == before
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
@@ -110,9 +108,9 @@ def test_batches_group_equal_shapes_and_calibration(tmp_path):
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed: pip install -e '.[ray]'")
 def test_scale_bench_compares_local_and_ray_and_plans_aachen(tmp_path):
-    from loc_pipeline import bench_scale
+    from loc_pipeline.bench import scale as bench_scale
     code = bench_scale.main(["--sizes", "12", "--modes", "local", "ray-1", "--keypoints", "256",
-                             "--rate-keypoints", "256", "--rate-matchers", "nearest_neighbor", "--no-docs",
+                             "--rate-keypoints", "256", "--rate-matchers", "nearest_neighbor",
                              "--out", str(tmp_path)])
     assert code == 0
     result = json.loads((tmp_path / "scale.json").read_text())

@@ -1,9 +1,9 @@
 """bench_amp runs end to end on a tiny dump (or says the CPU has no bf16 units)."""
 import numpy as np
 
-from loc_pipeline import bench_amp
+from loc_pipeline.bench import amp as bench_amp
 from matchers.training import data as tdata
-from matchers.training import dump as tdump
+from loc_pipeline import dump as tdump
 
 
 def test_bench_amp_prints_timings_and_agreement(tmp_path, capsys):

@@ -43,7 +43,7 @@ def test_paper_thresholds_option():
 
 
 def test_shared_basenames_are_written_whole_and_never_credited_to_each_other(tmp_path):
-    from loc_pipeline.io import read_poses, write_poses
+    from loc_pipeline.formats.io import read_poses, write_poses
     a, b = pose(np.eye(3), [0, 0, 0]), pose(rot_z(90.0), [5, 0, 0])
     path = write_poses(tmp_path / "results.txt", {"images/0.jpg": a, "night/images/0.jpg": b})
     assert set(read_poses(path)) == {"images/0.jpg", "night/images/0.jpg"}

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from loc_pipeline import config as config_mod, executor, extract, localize, match
-from loc_pipeline.io import h5_differences, write_pairs
+from loc_pipeline import config as config_mod, extract, localize, match
+from loc_pipeline.runtime import executor
+from loc_pipeline.formats.io import h5_differences, write_pairs
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                 reason="Ray is not installed: pip install -e '.[ray]' (the Makefile's test target does)")
@@ -117,7 +118,8 @@ MATCH_SCRIPT = textwrap.dedent("""
     import logging, sys, torch
     from pathlib import Path
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    from loc_pipeline import executor, match
+    from loc_pipeline import match
+    from loc_pipeline.runtime import executor
     torch.set_num_threads(1)
     conf = dict(executor.DEFAULT_CONF, name="ray", local_cpus=2, threads=1, chunk_pairs=4, max_retries=int(sys.argv[4]))
     match.main({"name": "nearest_neighbor"}, Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3]), executor=conf)

@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 
 from loc_pipeline import extract
-from loc_pipeline.io import read_features
+from loc_pipeline.formats.io import read_features
 
 
 def blob_image(centres, sigma=3.0, shape=(120, 160)):

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from loc_pipeline import extract_kornia
-from loc_pipeline.io import list_h5_names
+from loc_pipeline.formats.io import list_h5_names
 
 from conftest import shared_path
 

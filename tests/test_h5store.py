@@ -10,8 +10,8 @@ import h5py
 import numpy as np
 import pytest
 
-from loc_pipeline.h5store import H5Writer
-from loc_pipeline.io import list_h5_names
+from loc_pipeline.formats.h5store import H5Writer
+from loc_pipeline.formats.io import list_h5_names
 
 
 def items(n):
@@ -68,7 +68,7 @@ def test_adding_to_a_final_file_keeps_old_items(tmp_path):
 
 WRITER_SCRIPT = """
 import sys, numpy as np
-from loc_pipeline.h5store import H5Writer
+from loc_pipeline.formats.h5store import H5Writer
 w = H5Writer(sys.argv[1], {"c": 1}, "features", flush_items=1)
 for i in range(100000):
     w.add(f"db/{i:06d}.jpg", {"keypoints": np.full((50, 2), i, np.float32)})

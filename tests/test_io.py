@@ -4,7 +4,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from loc_pipeline import io
+from loc_pipeline.formats import io
 
 
 def test_names_to_pair_matches_hloc():
@@ -81,7 +81,7 @@ def test_poses_round_trip_uses_wxyz_world_to_camera(tmp_path):
 
 
 def test_provenance_mismatch_names_the_key(tmp_path):
-    from loc_pipeline.h5store import H5Writer
+    from loc_pipeline.formats.h5store import H5Writer
     path = tmp_path / "f.h5"
     w = H5Writer(path, {"extract": {"max_keypoints": 100}}, "features")
     w.add("db/a.jpg", {"keypoints": np.zeros((1, 2))})

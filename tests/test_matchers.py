@@ -237,7 +237,7 @@ def test_matches_of_other_weights_are_never_reused(tmp_path):
 
 
 def test_a_worker_with_other_weights_refuses_to_match(tmp_path):
-    from loc_pipeline.executor import check_weights
+    from loc_pipeline.match import check_weights
     from loc_pipeline.match import matcher_identity
     conf = {"name": "cne", "weights": "bundled"}
     check_weights("cne", conf, matcher_identity(conf)["weights_sha256"])

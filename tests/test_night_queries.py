@@ -7,7 +7,7 @@ import pytest
 
 from loc_pipeline import localize
 from loc_pipeline.datasets import kitti, night, strecha
-from loc_pipeline.photometric import night_like, night_seed
+from loc_pipeline.datasets.photometric import night_like, night_seed
 
 from conftest import shared_path
 

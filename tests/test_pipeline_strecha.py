@@ -8,7 +8,7 @@ import pytest
 
 from loc_pipeline import extract, localization, localize, match, pairs, triangulate
 from loc_pipeline.datasets import strecha
-from loc_pipeline.io import read_poses
+from loc_pipeline.formats.io import read_poses
 
 from conftest import shared_path
 
@@ -76,7 +76,7 @@ def test_covisibility_clustering_localizes_too(tmp_path, strecha_run):
 def test_custom_dataset_from_a_colmap_model(tmp_path, strecha_run):
     """--dataset custom on a reference model and query list written from the fountain fold."""
     from loc_pipeline.datasets import strecha as strecha_ds
-    from loc_pipeline.io import write_poses, write_query_list
+    from loc_pipeline.formats.io import write_poses, write_query_list
     split = strecha_ds.prepare(shared_path("data", "strecha", "fountain-P11"), tmp_path)[1]
     queries = write_query_list(tmp_path / "queries.txt", split.queries)
     gt = write_poses(tmp_path / "gt.txt", split.gt, basename=False)

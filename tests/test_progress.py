@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from loc_pipeline.progress import PeakMemory, RateEstimate, format_duration
+from loc_pipeline.runtime.progress import PeakMemory, RateEstimate, format_duration
 
 
 def test_estimate_logged_once_after_warmup(caplog):

@@ -13,7 +13,7 @@ import pytest
 
 from conftest import shared_path
 from loc_pipeline import config, reconstruct
-from matchers.training import dump
+from loc_pipeline import dump
 
 ARGS = ["--set", "extract.max_keypoints=2048"]
 pytestmark = pytest.mark.slow
@@ -130,7 +130,7 @@ def test_similarity_alignment_recovers_a_known_transform():
 def test_custom_dataset_without_reference_builds_the_map_and_localizes(tmp_path):
     """--dataset custom --images --queries, no --reference: SfM of the other images, then localization."""
     from loc_pipeline import localize
-    from loc_pipeline.io import read_poses
+    from loc_pipeline.formats.io import read_poses
     scene = shared_path("data", "strecha", "fountain-P11")
     views = {v.name: v for v in dump.load_strecha(scene)}
     held_out = ("0003.jpg", "0007.jpg", "0010.jpg")

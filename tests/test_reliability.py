@@ -26,7 +26,7 @@ def h5_contents(path: Path) -> dict:
 
 
 def run_cli(scene: Path, out: Path, kill_at: str | None = None, timeout: int = 600) -> int:
-    """Run the CLI in a subprocess; ``kill_at='stage:count'`` makes it SIGKILL itself there (loc_pipeline.faults)."""
+    """Run the CLI in a subprocess; ``kill_at='stage:count'`` makes it SIGKILL itself there (loc_pipeline.runtime.faults)."""
     cmd = [sys.executable, "-m", "loc_pipeline.localize", "--data-dir", str(scene), "--outputs", str(out), *ARGS]
     env = {**os.environ, "LOC_PIPELINE_FLUSH_ITEMS": "4"}
     if kill_at:

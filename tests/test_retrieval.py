@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from loc_pipeline import retrieval
-from loc_pipeline.io import read_pairs
+from loc_pipeline.formats.io import read_pairs
 
 
 def test_kmeans_finds_separated_clusters():

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from matchers.training import data as tdata
-from matchers.training import dump as tdump
+from loc_pipeline import dump as tdump
 from matchers.training import metrics
 from matchers.training.train import parse_args, train
 
@@ -188,7 +188,7 @@ def test_cpu_amp_without_bf16_units_is_refused(tiny_dump, tmp_path, monkeypatch)
 
 
 def test_night_like_is_dark_noisy_uneven_and_deterministic():
-    from loc_pipeline.photometric import night_like, night_seed
+    from loc_pipeline.datasets.photometric import night_like, night_seed
     rng = np.random.default_rng(0)
     day = np.clip(rng.normal(150, 40, size=(120, 160)), 0, 255).astype(np.uint8)
     night = night_like(day, night_seed("a.jpg", 0))

@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("matplotlib")
 from loc_pipeline import viz  # noqa: E402
-from loc_pipeline.io import write_poses, write_query_list  # noqa: E402
+from loc_pipeline.formats.io import write_poses, write_query_list  # noqa: E402
 
 
 def texts(fig) -> str:
@@ -158,7 +158,7 @@ def tiny_run(tmp_path) -> Path:
     """A one-split run folder written by hand: 2 db images, 2 queries (one localized, one failed)."""
     import cv2
     import h5py
-    from loc_pipeline.io import names_to_pair
+    from loc_pipeline.formats.io import names_to_pair
     width, height = 160, 120
     K = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
     cam = pycolmap.Camera(model="PINHOLE", width=width, height=height, params=[100.0, 100.0, 80.0, 60.0])

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pycolmap
 
-from ..io import parse_retrieval, read_poses, write_pairs
+from ..formats.io import parse_retrieval, read_poses, write_pairs
 from . import layout, nvm
 from .base import AACHEN_THRESHOLDS, DatasetError, Split
 

@@ -9,17 +9,20 @@ the results format. Optional ``--pairs-db`` / ``--pairs-loc`` replace the defaul
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import pycolmap
 
-from ..io import read_poses, read_query_list
+from ..formats.io import read_poses, read_query_list
 from .base import AACHEN_THRESHOLDS, DatasetError, Split
 
 
 def prepare(images: Path | None = None, reference: Path | None = None, queries: Path | None = None,
             gt: Path | None = None, pairs_db: Path | None = None, pairs_loc: Path | None = None,
-            condition: str = "day", work_dir: Path | None = None, config: dict | None = None,
-            features: Path | None = None, **_) -> list[Split]:
+            condition: str = "day", work_dir: Path | None = None,
+            build_reference: Callable[[Path, Path, Path], Path] | None = None, **_) -> list[Split]:
+    """The custom split; without ``reference``, ``build_reference(images, queries, work_dir)`` makes the map
+    (``loc_pipeline.reconstruct.reference_from_photos``, passed in by the CLI)."""
     for flag, value in (("--images", images), ("--queries", queries)):
         if value is None:
             raise DatasetError(f"--dataset custom needs {flag}")
@@ -27,8 +30,10 @@ def prepare(images: Path | None = None, reference: Path | None = None, queries: 
         if value is not None and not Path(value).exists():
             raise DatasetError(f"{flag} {value}: not found")
     if reference is None:
-        reference = reference_from_photos(Path(images), Path(queries), Path(work_dir or "outputs/custom"), config,
-                                          features)
+        if build_reference is None:
+            raise DatasetError("--dataset custom without --reference needs a map builder (run it through "
+                               "python -m loc_pipeline.localize, which reconstructs the photos)")
+        reference = build_reference(Path(images), Path(queries), Path(work_dir or "outputs/custom"))
     rec = pycolmap.Reconstruction(str(reference))
     if rec.num_images() == 0:
         raise DatasetError(f"--reference {reference}: the model has no images")
@@ -38,21 +43,3 @@ def prepare(images: Path | None = None, reference: Path | None = None, queries: 
                   conditions={q: condition for q, _ in query_list},
                   gt=read_poses(gt) if gt else None, thresholds=AACHEN_THRESHOLDS,
                   pairs_db=Path(pairs_db) if pairs_db else None, pairs_loc=Path(pairs_loc) if pairs_loc else None)]
-
-
-def reference_from_photos(images: Path, queries: Path, work_dir: Path, config: dict | None,
-                          features: Path | None = None) -> Path:
-    """Reconstruct the database images (all images that are not queries) into ``work_dir/reference/sfm``.
-
-    The map is built with the run's features (extracted into ``features``, the run's own file, when given, so
-    that localization does not extract them again) and the default NN-ratio matcher, so that a pruner under
-    test is compared on the same map as the baseline.
-    """
-    from .. import config as config_mod, extract, reconstruct
-    query_names = {name for name, _ in read_query_list(queries)}
-    db_names = [n for n in extract.list_images(images) if n not in query_names]
-    conf = config_mod.load()
-    if config:
-        conf.update(extract=config["extract"], device=config["device"], match=config["match"])
-    manifest = reconstruct.run(images, work_dir / "reference", conf, names=db_names, features=features)
-    return Path(manifest["sfm"])

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pycolmap
 
-from ..io import read_poses, read_query_list
+from ..formats.io import read_poses, read_query_list
 from .base import AACHEN_THRESHOLDS, DatasetError, Split
 
 

@@ -2,7 +2,7 @@
 
 Every query ``dir/q.jpg`` gains a twin ``night/dir/q_night.jpg`` (a basename of its own, since hloc's results
 files keep only basenames): the same camera and ground-truth pose, its pixels passed through
-the fixed transform :func:`loc_pipeline.photometric.night_like` (dark, unevenly lit, noisy), condition
+the fixed transform :func:`loc_pipeline.datasets.photometric.night_like` (dark, unevenly lit, noisy), condition
 ``night``; the originals stay as ``day``. The split then reads its images from a folder under ``work_dir``
 that links to the originals and holds the rendered twins, written once per image (atomically, so a killed
 run leaves no half image) and reused by later runs with the same seed.
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import cv2
 
-from ..photometric import night_like, night_seed
+from .photometric import night_like, night_seed
 from .base import DatasetError, Split
 
 PREFIX = "night/"

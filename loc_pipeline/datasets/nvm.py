@@ -15,7 +15,7 @@ from typing import Iterator, Sequence
 import numpy as np
 import pycolmap
 
-from ..io import FormatError, read_query_list
+from ..formats.io import FormatError, read_query_list
 from .base import DatasetError
 
 logger = logging.getLogger("loc_pipeline")

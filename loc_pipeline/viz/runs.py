@@ -81,7 +81,7 @@ def _guess_data_dir(manifest: dict, run_dir: Path) -> Path | None:
 
 
 def _split_queries(manifest_value, data_dir: Path | None, run_dir: Path) -> dict:
-    from ..io import read_query_list
+    from ..formats.io import read_query_list
     if manifest_value:
         path = _resolve(manifest_value, run_dir)
         if path is not None and path.exists():
@@ -203,7 +203,7 @@ def query_inliers(split: RunSplit, query: str, ransac_max_error: float = 12.0) -
     A split whose triangulation failed (no sfm in the manifest) has no 2D-3D matches.
     """
     import pycolmap
-    from ..io import get_keypoints, open_h5, parse_retrieval, read_poses
+    from ..formats.io import get_keypoints, open_h5, parse_retrieval, read_poses
     from ..localization import correspondences_2d3d
     kp = get_keypoints(split.features, query)
     idx, ids = np.zeros(0, np.int64), np.zeros(0, np.int64)

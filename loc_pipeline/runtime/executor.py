@@ -24,7 +24,7 @@ from typing import Callable, Iterator, Sequence
 
 from tqdm import tqdm
 
-from .h5store import H5Writer
+from ..formats.h5store import H5Writer
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -130,12 +130,14 @@ def chunk_key(items: Sequence) -> str:
     return hashlib.sha1(json.dumps(list(items)).encode()).hexdigest()[:12]
 
 
-def map_chunks(task: Callable, todo: Sequence, chunk_size: int, writer: H5Writer, executor: dict, label: str,
+def map_chunks(chunk_fn: Callable, todo: Sequence, chunk_size: int, writer: H5Writer, executor: dict, label: str,
                unit: str, **kwargs) -> list:
-    """Run ``task(writer_args, items, threads, **kwargs)`` as one Ray task per chunk of ``todo``, then merge.
+    """Run ``chunk_fn(part_writer, items, **kwargs)`` as one Ray task per chunk of ``todo``, then merge the parts.
 
-    Returns the tasks' return values (in completion order). ``writer`` is the stage's own writer: its output
-    file and provenance are what every task writes parts for, and it merges them at the end.
+    ``chunk_fn`` is the stage's own function for a chunk: it adds its items to ``part_writer`` (a writer of part
+    files of ``writer``'s output, named after the chunk so that a retried task finds what its earlier try
+    flushed) and returns a result. Returns the results in completion order. ``chunk_fn`` and ``kwargs`` must be
+    picklable (module-level functions, plain data).
     """
     ray = _ray()
     writer.flush()
@@ -143,12 +145,12 @@ def map_chunks(task: Callable, todo: Sequence, chunk_size: int, writer: H5Writer
     writer_args = {"path": str(writer.path), "config": writer.config, "what": writer.what}
     threads = executor["threads"] or executor["num_cpus"]
     with session(executor):
-        remote = ray.remote(task).options(num_cpus=executor["num_cpus"], num_gpus=executor["num_gpus"],
-                                          max_retries=executor["max_retries"])
+        remote = ray.remote(run_chunk).options(num_cpus=executor["num_cpus"], num_gpus=executor["num_gpus"],
+                                               max_retries=executor["max_retries"])
         kwargs_ref = ray.put(kwargs)
         sizes = {}
         for chunk in chunks:
-            sizes[remote.remote(writer_args, chunk_key(chunk), chunk, threads, kwargs_ref)] = len(chunk)
+            sizes[remote.remote(chunk_fn, writer_args, chunk_key(chunk), chunk, threads, kwargs_ref)] = len(chunk)
         results = []
         pending = list(sizes)
         try:
@@ -163,6 +165,16 @@ def map_chunks(task: Callable, todo: Sequence, chunk_size: int, writer: H5Writer
                 ray.cancel(ref)
     writer.finalize()
     return results
+
+
+def run_chunk(chunk_fn: Callable, writer_args: dict, key: str, items: list, threads: int, kwargs: dict):
+    """The body of every Ray task: threads set, a part writer for this chunk, ``chunk_fn`` run, parts flushed."""
+    _set_threads(threads)
+    writer = H5Writer(Path(writer_args["path"]), writer_args["config"], writer_args["what"], part_prefix=f"ray-{key}")
+    try:
+        return chunk_fn(writer, items, **kwargs)
+    finally:
+        writer.flush()
 
 
 def _get(ray, ref, label: str, retries: int):
@@ -180,73 +192,8 @@ def _get(ray, ref, label: str, retries: int):
                             "rerun to resume") from err
 
 
-def _task_writer(writer_args: dict, key: str) -> H5Writer:
-    return H5Writer(Path(writer_args["path"]), writer_args["config"], writer_args["what"], part_prefix=f"ray-{key}")
-
-
 def _set_threads(threads: int) -> None:
     import cv2
     import torch
     torch.set_num_threads(int(threads))
     cv2.setNumThreads(int(threads))
-
-
-def extract_chunk(writer_args: dict, key: str, names: list[str], threads: int, kwargs: dict) -> dict:
-    """Ray task: features of ``names`` into parts of the features file (skips what an earlier try flushed)."""
-    from .extract import extract_into
-    _set_threads(threads)
-    writer = _task_writer(writer_args, key)
-    todo = [n for n in names if n not in writer.done]
-    detector = kwargs["detector"]
-    detect = detector(kwargs["conf"]) if detector is not None and todo else None
-    try:
-        skipped, empty = extract_into(writer, todo, Path(kwargs["image_dir"]), kwargs["conf"],
-                                      kwargs["skip_unreadable"], detect, progress=False)
-    finally:
-        writer.flush()
-    return {"skipped": skipped, "empty": empty}
-
-
-_MODELS: dict[str, object] = {}
-
-
-def check_weights(name: str, conf: dict, expected: str | None) -> None:
-    """Refuse to match on a worker whose weights file differs from the one the driver recorded."""
-    from matchers.pruner import BUNDLED, resolve_weights, weights_sha256
-    found = weights_sha256(name, conf) if name in BUNDLED else None
-    if found != expected:
-        raise RuntimeError(f"match ({name}): the weights at {resolve_weights(name, conf)} on this worker have digest "
-                           f"{found}, the driver recorded {expected}; give every machine the same weights file")
-
-
-def _model(conf: dict, device: str):
-    """The matcher of ``conf``, built once per worker process (Ray reuses its workers)."""
-    import matchers
-    key = json.dumps(conf, sort_keys=True, default=str) + device
-    if key not in _MODELS:
-        params = dict(conf)
-        name = params.pop("name")
-        _MODELS.clear()
-        _MODELS[key] = matchers.get(name)(params).eval().to(device)
-    return _MODELS[key]
-
-
-def match_chunk(writer_args: dict, key: str, pairs: list[list[str]], threads: int, kwargs: dict) -> int:
-    """Ray task: matches of ``pairs`` into parts of the matches file; returns the number of matches."""
-    from .match import FeatureCache, match_into, stored_pair_keys
-    _set_threads(threads)
-    device = kwargs["device"]
-    if device == "cpu" and _ray().get_gpu_ids():
-        device = "cuda"
-    writer = _task_writer(writer_args, key)
-    todo = [(a, b) for a, b in pairs if not stored_pair_keys(writer.done, a, b)]
-    intrinsics = kwargs["intrinsics"]
-    model = _model(kwargs["conf"], device)
-    check_weights(kwargs["conf"]["name"], model.conf, writer_args["config"]["matcher"].get("weights_sha256"))
-    cache = FeatureCache(kwargs["features"])
-    try:
-        return match_into(writer, model, todo, cache, intrinsics, device, kwargs["batch_size"],
-                          kwargs["conf"]["name"], progress=False)
-    finally:
-        writer.flush()
-        cache.close()

@@ -28,12 +28,12 @@ from pathlib import Path
 
 import torch
 
-from . import extract, match
-from .datasets import synthetic
-from .io import h5_differences, read_pairs, write_pairs
+from .. import extract, match
+from ..datasets import synthetic
+from .machine import machine
+from ..formats.io import h5_differences, read_pairs, write_pairs
 
-ROOT = Path(__file__).resolve().parents[1]
-DOCS = ROOT / "docs" / "scale.md"
+ROOT = Path(__file__).resolve().parents[2]
 SIZES = [36, 72, 144]
 MODES = ["local", "ray-1", "ray-2"]
 STAGES = ["extract", "pairs_db", "match_db", "triangulate", "pairs_loc", "match_loc", "localize"]
@@ -197,14 +197,12 @@ def parse_args(argv):
     p.add_argument("--matcher", default="nearest_neighbor")
     p.add_argument("--rate-keypoints", type=int, default=4096, help="keypoints of the rates the plan uses")
     p.add_argument("--rate-matchers", nargs="+", default=["nearest_neighbor", "lecot"])
-    p.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_scale")
-    p.add_argument("--docs", type=Path, default=DOCS, help="markdown file to append to")
-    p.add_argument("--no-docs", action="store_true")
+    p.add_argument("--out", type=Path, default=Path("outputs") / "bench_scale",
+                   help="folder for scale.json and scale.md, the only files written (default outputs/bench_scale)")
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .bench import machine
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
     if "local" not in args.modes:
@@ -244,9 +242,6 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "scale.json").write_text(json.dumps(result, indent=1, default=str))
     text = markdown(result) if result["plan"] else json.dumps(rows, indent=1, default=str)
     (args.out / "scale.md").write_text(text)
-    if not args.no_docs:
-        with open(args.docs, "a") as f:
-            f.write(("\n" if args.docs.exists() and args.docs.stat().st_size else "") + text)
     print(text)
     return 0
 

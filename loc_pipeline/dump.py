@@ -12,7 +12,7 @@ images + COLMAP model (``custom``), unposed photos reconstructed here or a COLMA
 pairs by covisibility, labels from the SfM poses), and pure-geometry random scenes (``geometric``).
 
 ``--night-fraction F`` replaces the second image of a share F of the pairs by its night-like version
-(``loc_pipeline.photometric.night_like``), so that real photos carry day–night appearance change.
+(``loc_pipeline.datasets.photometric.night_like``), so that real photos carry day–night appearance change.
 """
 from __future__ import annotations
 
@@ -27,9 +27,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from loc_pipeline.photometric import night_like, night_seed
+from loc_pipeline.datasets.photometric import night_like, night_seed
 
-from .data import episym_np, write_pairs
+from matchers.training.data import episym_np, write_pairs
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff")
 
@@ -158,7 +158,7 @@ def load_synthetic(seed: int, workdir: Path, num_queries: int = 10) -> tuple[lis
 
     from loc_pipeline.datasets import synthetic
     from loc_pipeline.datasets.layout import read_queries
-    from loc_pipeline.io import read_poses
+    from loc_pipeline.formats.io import read_poses
 
     root = workdir / f"seed{seed}"
     synthetic.generate(root, seed, num_db=36, num_day=num_queries, num_night=num_queries)

@@ -272,3 +272,15 @@ def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
             raise FormatError(f"{path}:{i}: invalid quaternion in {line!r}")
         poses[parts[0]] = pycolmap.Rigid3d(pycolmap.Rotation3d(q / np.linalg.norm(q)), np.array([tx, ty, tz]))
     return poses
+
+
+def unique_pairs(pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Pairs without self-pairs, duplicates and reversed duplicates, in first-seen order."""
+    seen: set[tuple[str, str]] = set()
+    out = []
+    for a, b in pairs:
+        if a == b or (a, b) in seen or (b, a) in seen:
+            continue
+        seen.add((a, b))
+        out.append((a, b))
+    return out

@@ -1,8 +1,7 @@
 """Benchmarks: time and peak memory of every matcher and of the match stage, against the machine's GEMM floor.
 
 ``python -m loc_pipeline.bench [--device cpu|cuda] [--out DIR] [--sizes 512 1000 2000 4096 8192] [--quick]``
-writes ``bench.json`` and ``bench.md`` to ``--out`` and appends the markdown to ``docs/benchmarks.md``
-(``--quick`` appends only where ``--docs`` is given). The floor of a model is its FLOPs (FlopCounterMode, with
+writes ``bench.json`` and ``bench.md`` to ``--out`` (nothing else). The floor of a model is its FLOPs (FlopCounterMode, with
 the CPU flash-attention kernel added) divided by the best fp32 ``torch.matmul`` rate measured in the same run.
 Peak memory on CPU is the high-water mark of torch allocations, summed from ``torch.profiler`` memory events
 (scratch of MKL/oneDNN outside torch's allocator is not seen); on CUDA ``torch.cuda.max_memory_allocated``.
@@ -31,60 +30,16 @@ from torch.utils.flop_counter import FlopCounterMode
 import matchers
 from matchers.pruner import PAPER_PROTOCOL, candidates, ransac_filter
 
-from . import match as match_stage
-from .io import write_pairs
+from .. import match as match_stage
+from .machine import DeviceError, check_device, machine, synchronize
+from ..formats.io import write_pairs
 
-ROOT = Path(__file__).resolve().parents[1]
-DOCS = ROOT / "docs" / "benchmarks.md"
 MATCHERS = ["nearest_neighbor", "cne", "oanet", "lecot"]
 SIZES = [512, 1000, 2000, 4096, 8192]
 IMAGE_SIZE = (1536.0, 1024.0)
 FOCAL = 1200.0
 INLIER_RATIO = 0.3
 RANSAC_THRESHOLD = 1e-3
-
-
-class DeviceError(RuntimeError):
-    """The requested device is not usable here."""
-
-
-def check_device(device: str) -> torch.device:
-    """The torch device for ``device``; DeviceError when CUDA is asked for without a GPU."""
-    if device == "cuda" and not torch.cuda.is_available():
-        built = "with" if torch.version.cuda else "without"
-        raise DeviceError(f"--device cuda: no CUDA GPU is available (torch {torch.__version__} was built {built} "
-                          "CUDA, torch.cuda.is_available() is False); run with --device cpu")
-    return torch.device(device)
-
-
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def machine(device: torch.device) -> dict:
-    """What the numbers were measured on."""
-    info = {"cpu": platform.processor() or "unknown", "logical_cpus": os.cpu_count(), "torch": torch.__version__,
-            "threads": torch.get_num_threads(), "device": str(device), "python": platform.python_version(),
-            "opencv": cv2.__version__, "platform": platform.platform()}
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-        fields = [line.split(":", 1) for line in text.splitlines() if ":" in line]
-        values = {k.strip(): v.strip() for k, v in fields}
-        info["cpu"] = values.get("model name", info["cpu"])
-        info["cores_per_socket"] = int(values["cpu cores"]) if "cpu cores" in values else None
-        info["flags_avx512f"] = "avx512f" in values.get("flags", "").split()
-    except OSError:
-        pass
-    try:
-        import pycolmap
-        info["pycolmap"] = pycolmap.__version__
-    except ImportError:
-        info["pycolmap"] = None
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-    info["load_average"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    return info
 
 
 def gemm_rate(device: torch.device, shapes: list[tuple[int, int, int]], repeats: int) -> dict:
@@ -279,8 +234,8 @@ def stage_inputs(work: Path, quick: bool, keypoints: int) -> tuple[Path, list[tu
     if not quick:
         import json
 
-        from . import extract
-        from .datasets import synthetic
+        from .. import extract
+        from ..datasets import synthetic
 
         root = synthetic.generate(work / "embedded_scene", seed=0)
         overlap = json.loads((root / "scene.json").read_text())["query_overlap"]
@@ -501,7 +456,8 @@ def targets(result: dict) -> list[dict]:
 def parse_args(argv):
     parser = argparse.ArgumentParser(prog="python -m loc_pipeline.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench")
+    parser.add_argument("--out", type=Path, default=Path("outputs") / "bench",
+                        help="folder for bench.json and bench.md, the only files written (default outputs/bench)")
     parser.add_argument("--sizes", type=int, nargs="+")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, one repeat: a smoke test")
     parser.add_argument("--matchers", nargs="+", default=MATCHERS, choices=matchers.available())
@@ -510,17 +466,12 @@ def parse_args(argv):
     parser.add_argument("--budget", type=float, default=2.0, help="seconds after which repeats stop")
     parser.add_argument("--match-keypoints", type=int, help="keypoints per image of the match-stage features")
     parser.add_argument("--batch-size", type=int, default=8, help="batch_size of the batched match stage")
-    parser.add_argument("--docs", type=Path, help=f"markdown file to append to (default {DOCS}; not with --quick)")
-    parser.add_argument("--no-docs", action="store_true", help="do not append to any docs file")
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run every benchmark; write ``bench.json`` and ``bench.md`` to ``--out`` and append the markdown to docs."""
+    """Run every benchmark; write ``bench.json`` and ``bench.md`` to ``--out``."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    if "--scale" in argv:
-        from . import bench_scale
-        return bench_scale.main([a for a in argv if a != "--scale"])
     args = parse_args(argv)
     try:
         device = check_device(args.device)
@@ -567,13 +518,7 @@ def main(argv: list[str] | None = None) -> int:
     text = markdown(result)
     (args.out / "bench.json").write_text(json.dumps(result, indent=1, default=str))
     (args.out / "bench.md").write_text(text)
-    docs = None if args.no_docs else (args.docs or (None if quick else DOCS))
-    if docs is not None:
-        docs.parent.mkdir(parents=True, exist_ok=True)
-        with open(docs, "a") as f:
-            f.write(("\n" if docs.exists() and docs.stat().st_size else "") + text)
-    log(f"wrote {args.out / 'bench.json'}, {args.out / 'bench.md'}" + (f", appended to {docs}" if docs else "")
-        + f" ({result['seconds']:.0f} s)")
+    log(f"wrote {args.out / 'bench.json'}, {args.out / 'bench.md'} ({result['seconds']:.0f} s)")
     return 0
 
 

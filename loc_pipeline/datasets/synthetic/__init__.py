@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from .synthetic_render import (INNER_HALF, SCENE_VERSION, TOWN_HALF, Scene, cast_rays, make_scene,
+from .render import (INNER_HALF, SCENE_VERSION, TOWN_HALF, Scene, cast_rays, make_scene,
                                render_view)
 
 __all__ = ["SCENE_VERSION", "Scene", "generate", "make_scene", "render_view", "look_at", "rotmat_to_qvec",

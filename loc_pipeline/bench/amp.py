@@ -1,6 +1,6 @@
 """LeCoT in bf16 on the CPU against fp32: time per pair at N candidates, and how often the inlier decision agrees.
 
-``python -m loc_pipeline.bench_amp --data kitti2_val.h5 [--weights W] [--n 2000] [--every 10] [--threads 1]``
+``python -m loc_pipeline.bench.amp --data kitti2_val.h5 [--weights W] [--n 2000] [--every 10] [--threads 1]``
 prints both timings (median of ``--repeats`` calls, after a warm-up) and the share of candidates whose
 paper-rule decision (residual to E below 1e-4) is the same under ``torch.autocast("cpu", torch.bfloat16)``
 as in fp32, over every ``--every``-th pair of an OANet-format dump. On a CPU without bf16 units it says so.
@@ -37,7 +37,7 @@ def time_per_pair(net, xs: torch.Tensor, amp: bool, repeats: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--data", type=Path, required=True, help="OANet-format dump (matchers.training.dump)")
+    p.add_argument("--data", type=Path, required=True, help="OANet-format dump (loc_pipeline.dump)")
     p.add_argument("--weights", type=Path, default=None, help="LeCoT weights (default: bundled)")
     p.add_argument("--n", type=int, default=2000, help="candidates of the timed pair")
     p.add_argument("--every", type=int, default=10, help="use every k-th pair for the agreement")
