@@ -2,16 +2,20 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from matchers.nets.geometry import (
     _eight_point_rows,
     episym,
+    episym_np,
     essential_from_pose,
+    essential_np,
     normalize_keypoints,
     pseudo_intrinsics,
     skew,
+    skew_np,
     weighted_eight_point,
 )
 
@@ -127,6 +131,22 @@ def test_skew_and_essential_from_pose():
     assert torch.allclose(E1, essential_from_pose(R, 7.5 * t[0]))
     assert torch.allclose(torch.linalg.matrix_norm(E1), torch.tensor(math.sqrt(2.0), dtype=torch.float64))
     assert essential_from_pose(R.expand(5, 3, 3), t).shape == (5, 3, 3)
+
+
+def test_numpy_twins_match_the_torch_functions():
+    """The dumps' labels (numpy) and the networks' residuals (torch) are one definition: float64 agreement."""
+    gen = torch.Generator().manual_seed(8)
+    R, t = random_rotation(gen), torch.randn(3, generator=gen, dtype=torch.float64)
+    np.testing.assert_allclose(skew_np(t.numpy()), skew(t).numpy(), rtol=0, atol=0)
+    np.testing.assert_allclose(skew_np(t.numpy()[:, None]) @ [1.0, 2.0, 3.0], np.cross(t.numpy(), [1.0, 2.0, 3.0]),
+                               rtol=1e-12)
+    E = essential_np(R.numpy(), t.numpy())
+    assert np.linalg.norm(E) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(E * math.sqrt(2.0), essential_from_pose(R, t).numpy(), rtol=1e-12, atol=1e-15)
+    x = torch.randn(1, 30, 4, generator=gen, dtype=torch.float64)
+    d = episym(x[..., :2], x[..., 2:], torch.from_numpy(E)[None])[0].numpy()
+    np.testing.assert_allclose(episym_np(x[0, :, :2].numpy(), x[0, :, 2:].numpy(), E), d, rtol=1e-12)
+    assert np.all(np.isfinite(episym_np(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((3, 3)))))
 
 
 def test_normalize_keypoints_with_pseudo_intrinsics():

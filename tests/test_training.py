@@ -11,6 +11,7 @@ import torch
 
 from matchers.training import data as tdata
 from loc_pipeline import dump as tdump
+from matchers.nets.geometry import episym_np, essential_np
 from matchers.training import metrics
 from matchers.training.train import parse_args, train
 
@@ -49,8 +50,8 @@ def test_oanet_format_roundtrip(tmp_path):
         for key in tdata.KEYS:
             np.testing.assert_allclose(np.asarray(a[key], np.float32).reshape(-1), b[key].reshape(-1), rtol=1e-6)
     item = tdata.CorrespondenceDataset(path)[0]
-    E = tdata.essential_np(item["R"], item["t"])
-    assert tdata.episym_np(item["virt"][:, :2], item["virt"][:, 2:], E).max() < 1e-8
+    E = essential_np(item["R"], item["t"])
+    assert episym_np(item["virt"][:, :2], item["virt"][:, 2:], E).max() < 1e-8
     batch = tdata.collate([tdata.CorrespondenceDataset(path)[i] for i in range(3)], 50, np.random.default_rng(0))
     assert batch["xs"].shape == (3, 1, 50, 4) and batch["virt"].shape == (3, 400, 4)
     rows = batch["xs"][0, 0].numpy()

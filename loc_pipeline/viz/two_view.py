@@ -71,10 +71,9 @@ def epipolar_error_px(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.n
     ``kp0``/``kp1`` are (M, 2) matched keypoints in hloc's convention, ``K`` in COLMAP's, poses cam_from_world;
     the same measure the triangulation stage thresholds (``max_epipolar_error``).
     """
+    from matchers.nets.geometry import skew_np
     rel = pose1 * pose0.inverse()
-    t = np.asarray(rel.translation, np.float64)
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    F = np.linalg.inv(K1).T @ tx @ rel.rotation.matrix() @ np.linalg.inv(K0)
+    F = np.linalg.inv(K1).T @ skew_np(rel.translation) @ rel.rotation.matrix() @ np.linalg.inv(K0)
     x0 = np.concatenate([np.asarray(kp0, np.float64).reshape(-1, 2) + 0.5, np.ones((len(kp0), 1))], 1)
     x1 = np.concatenate([np.asarray(kp1, np.float64).reshape(-1, 2) + 0.5, np.ones((len(kp1), 1))], 1)
     l1 = x0 @ F.T

@@ -1,12 +1,14 @@
-"""Two-view geometry shared by the correspondence-pruning networks.
+"""Two-view geometry of the correspondence pruners: the networks, their losses and the training labels.
 
-Small typed functions on batched tensors. Coordinates are calibrated
-(intrinsics-normalised) unless stated otherwise; ``E`` maps image-1 points to
+Small typed functions on batched tensors, and beside them the numpy versions (``*_np``, float64, one pair)
+that label training dumps on the CPU, so that a network's residual and a dump's label are one definition.
+Coordinates are calibrated (intrinsics-normalised) unless stated otherwise; ``E`` maps image-1 points to
 epipolar lines in image 2, ``x2h^T E x1h = 0``.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -17,6 +19,9 @@ __all__ = [
     "essential_from_pose",
     "normalize_keypoints",
     "pseudo_intrinsics",
+    "skew_np",
+    "essential_np",
+    "episym_np",
 ]
 
 
@@ -137,3 +142,27 @@ def pseudo_intrinsics(
         dtype=dtype,
         device=device,
     )
+
+
+def skew_np(t: np.ndarray) -> np.ndarray:
+    """``[t]_x`` of one 3-vector in float64, the numpy twin of :func:`skew`: (3,) or (3, 1) -> (3, 3)."""
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+
+def essential_np(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``E = [t]_x R`` scaled to unit Frobenius norm (float64), the essential matrix of a dump pair's pose."""
+    E = skew_np(t) @ np.asarray(R, dtype=np.float64).reshape(3, 3)
+    return E / max(np.linalg.norm(E), 1e-12)
+
+
+def episym_np(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """:func:`episym` of one pair in float64, the dumps' GT label: (N, 2), (N, 2), (3, 3) -> (N,)."""
+    n = len(x1)
+    x1h = np.concatenate([x1, np.ones((n, 1))], 1).astype(np.float64)
+    x2h = np.concatenate([x2, np.ones((n, 1))], 1).astype(np.float64)
+    E = np.asarray(E, dtype=np.float64).reshape(3, 3)
+    Ex1 = x1h @ E.T
+    Etx2 = x2h @ E
+    num = np.sum(x2h * Ex1, 1) ** 2
+    return num * (1.0 / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + 1e-15) + 1.0 / (Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2 + 1e-15))

@@ -13,6 +13,8 @@ import h5py
 import numpy as np
 import torch
 
+from matchers.nets.geometry import episym_np, essential_np  # noqa: F401 (episym_np: loc_pipeline.dump's import)
+
 KEYS = ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
 SHAPES = {
     "xs": lambda n: (1, n, 4),
@@ -28,29 +30,6 @@ SHAPES = {
     "f1s": lambda n: (1, 2),
     "f2s": lambda n: (1, 2),
 }
-
-
-def skew(t: np.ndarray) -> np.ndarray:
-    """[t]_x of a 3-vector."""
-    t = np.asarray(t, dtype=np.float64).reshape(3)
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-
-
-def essential_np(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """E = [t]_x R, unit Frobenius norm."""
-    E = skew(t) @ np.asarray(R, dtype=np.float64).reshape(3, 3)
-    return E / max(np.linalg.norm(E), 1e-12)
-
-
-def episym_np(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """Symmetric epipolar distance (spec §1.3) of normalized points x1, x2 (N,2) under E."""
-    n = len(x1)
-    x1h = np.concatenate([x1, np.ones((n, 1))], 1).astype(np.float64)
-    x2h = np.concatenate([x2, np.ones((n, 1))], 1).astype(np.float64)
-    Ex1 = x1h @ E.T
-    Etx2 = x2h @ E
-    num = np.sum(x2h * Ex1, 1) ** 2
-    return num * (1.0 / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + 1e-15) + 1.0 / (Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2 + 1e-15))
 
 
 def _check_pair(pair: dict) -> dict:
