@@ -11,8 +11,8 @@ import torch
 import torch.nn.functional as F
 
 from matchers.nets.geometry import episym, essential_from_pose
+from matchers.protocol import GT_INLIER_THRESHOLD
 
-OBJ_GEOD_TH = 1e-4
 GEO_MARGIN = 0.1
 EPS = float(np.finfo(float).eps)
 
@@ -25,7 +25,7 @@ def geometric_loss(e_hat: torch.Tensor, virt: torch.Tensor, margin: float = GEO_
     return torch.clamp(d, max=margin).mean()
 
 
-def lecot_classification(logit: torch.Tensor, y: torch.Tensor, th: float = OBJ_GEOD_TH) -> torch.Tensor:
+def lecot_classification(logit: torch.Tensor, y: torch.Tensor, th: float = GT_INLIER_THRESHOLD) -> torch.Tensor:
     """CLNet class-balanced BCE with adaptive temperature exp(-|d-th|/th) on positives."""
     is_pos = (y < th).to(logit.dtype)
     is_neg = 1.0 - is_pos
@@ -49,7 +49,8 @@ def lecot_loss(out: dict, batch: dict, step: int, geo_warmup: int = 20000, geo_w
     return loss, parts
 
 
-def balanced_logloss(logit: torch.Tensor, y: torch.Tensor, eps: float = 0.0, th: float = OBJ_GEOD_TH) -> torch.Tensor:
+def balanced_logloss(logit: torch.Tensor, y: torch.Tensor, eps: float = 0.0,
+                     th: float = GT_INLIER_THRESHOLD) -> torch.Tensor:
     """CNe/OANet balanced log-loss: 0.5 mean over positives + 0.5 mean over negatives, batch mean."""
     is_pos = (y < th).to(logit.dtype)
     is_neg = 1.0 - is_pos

@@ -8,7 +8,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-OBJ_GEOD_TH = 1e-4
+from matchers.protocol import GT_INLIER_THRESHOLD, RANSAC_THRESHOLD
+
+OBJ_GEOD_TH = GT_INLIER_THRESHOLD
 FAIL = (np.pi, np.pi / 2)
 THS = np.arange(7) * 5
 
@@ -62,7 +64,7 @@ def _recover_pose(E, p1, p2, mask=None):
         return 0, None, None
 
 
-def find_essential(p1: np.ndarray, p2: np.ndarray, threshold: float = 1e-3, prob: float = 0.999,
+def find_essential(p1: np.ndarray, p2: np.ndarray, threshold: float = RANSAC_THRESHOLD, prob: float = 0.999,
                    retries: int = 5):
     """cv2.findEssentialMat on normalized points (K = I, RANSAC); (E stack, mask) or (None, None).
 
@@ -81,7 +83,7 @@ def find_essential(p1: np.ndarray, p2: np.ndarray, threshold: float = 1e-3, prob
     return E, mask
 
 
-def eval_decompose(p1s, p2s, dR, dt, mask=None, threshold: float = 1e-3, prob: float = 0.999):
+def eval_decompose(p1s, p2s, dR, dt, mask=None, threshold: float = RANSAC_THRESHOLD, prob: float = 0.999):
     """RANSAC E on the masked points, recoverPose per 3×3 candidate keeping most inliers → (err_q, err_t)."""
     p1s = np.ascontiguousarray(p1s, np.float64)
     p2s = np.ascontiguousarray(p2s, np.float64)
@@ -132,7 +134,7 @@ def pose_map(err_q, err_t) -> dict:
     return {f"mAP{int(THS[i])}": float(np.mean(acc[:i])) for i in range(1, len(THS))}
 
 
-def precision_recall(pred: np.ndarray, ys: np.ndarray, th: float = OBJ_GEOD_TH) -> tuple[float, float]:
+def precision_recall(pred: np.ndarray, ys: np.ndarray, th: float = GT_INLIER_THRESHOLD) -> tuple[float, float]:
     """Precision and recall of a predicted inlier mask against ``ys < th`` for one pair."""
     pred = np.asarray(pred, bool).reshape(-1)
     gt = np.asarray(ys).reshape(-1) < th
