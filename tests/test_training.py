@@ -13,7 +13,7 @@ from matchers.training import data as tdata
 from loc_pipeline import dump as tdump
 from matchers.nets.geometry import episym_np, essential_np
 from matchers.training import metrics
-from matchers.training.train import parse_args, train
+from matchers.training.train import check_resume_args, parse_args, train
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 WEIGHTS = Path(__file__).resolve().parents[1] / "matchers" / "weights"
@@ -79,6 +79,27 @@ def test_exact_resume(tiny_dump, tmp_path, model):
     assert a["iteration"] == b["iteration"] == 20
     for k, v in a["state_dict"].items():
         assert torch.equal(v, b["state_dict"][k]), k
+
+
+def test_resume_refuses_other_model_candidates_or_min_corr(tiny_dump, tmp_path):
+    rm = ["--candidates", "ratio-mutual", "--min-corr", "32"]
+    _train("cne", tiny_dump, tmp_path, 4, [*rm, "--stop-at", "2"])
+    ck = str(tmp_path / "checkpoint.pth")
+    with pytest.raises(SystemExit, match="--candidates ratio-mutual, this command gives --candidates nn"):
+        _train("cne", tiny_dump, tmp_path, 4, ["--resume", ck, "--min-corr", "32"])
+    with pytest.raises(SystemExit, match="--min-corr 32, this command gives --min-corr 16"):
+        _train("cne", tiny_dump, tmp_path, 4, ["--resume", ck, "--candidates", "ratio-mutual"])
+    with pytest.raises(SystemExit, match="--model cne, this command gives --model oanet"):
+        _train("oanet", tiny_dump, tmp_path, 4, ["--resume", ck, *rm])
+    assert _train("cne", tiny_dump, tmp_path, 4, ["--resume", ck, *rm])["iterations"] == 4
+
+
+def test_resume_reads_a_missing_or_default_argument_as_its_default():
+    a = parse_args(["--model", "lecot", "--train", "x.h5", "--iters", "1", "--resume", "ck.pth"])
+    check_resume_args(a, {}, 64, 64)
+    check_resume_args(a, {"model": "lecot", "candidates": "nn", "min_corr": None}, 64, 64)
+    with pytest.raises(SystemExit, match="--min-corr 64, this command gives --min-corr 40"):
+        check_resume_args(a, {"min_corr": None}, 40, 64)
 
 
 def test_init_fine_tunes_from_weights(tiny_dump, tmp_path):

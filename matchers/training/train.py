@@ -2,8 +2,10 @@
 
 Checkpoints use the official dict (``epoch``, ``state_dict``, ``best_acc``, ``optimizer``) plus the schedule,
 the RNG states and the iteration, so that N + M resumed iterations give the same weights as N + M in one go.
-``model_best.pth`` is selected on validation mAP20 without RANSAC (the released criterion; ties, e.g. all 0 early
-on, are broken by the F-score); ``log.csv`` holds the training loss, learning rate and validation metrics.
+``model_best.pth`` is selected on ``--val-metric`` (default mAP20 without RANSAC, the released criterion; ties,
+e.g. all 0 early on, are broken by the F-score); ``log.csv`` holds the training loss, learning rate and validation
+metrics. A run has four parts: the data (:func:`load_data`), the optimizer with its resume
+(:func:`build_state`), one step (:func:`train_step`) and validation with selection (:func:`validate_and_select`).
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import csv
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from matchers.lecot import LeCoT
+from matchers.protocol import RATIO_THRESHOLD
 
 from . import metrics
 from .data import CorrespondenceDataset, collate, read_pairs
@@ -31,6 +35,12 @@ RELEASED = {"warmup_iters": 100000, "milestones": (200000, 400000), "gamma": 0.4
 CSV_FIELDS = ["iteration", "loss", "cls", "geo", "lr", "skipped", "val_mAP5", "val_mAP20", "val_precision",
               "val_recall", "val_fscore", "elapsed_s", "val_mAP5_ransac"]
 VAL_METRICS = ("mAP20_noransac", "mAP5_ransac")
+VAL_DECISION = {"nn": "residual", "ratio-mutual": LeCoT.default_conf["decision"]}
+"""LeCoT's inlier decision during validation, by candidates: the paper's residual rule on every 1-NN match (the
+OANet protocol, as :mod:`matchers.training.evaluate` scores it), the localization matcher's default decision on
+the NN-ratio candidates it gives the network. OANet and CNe always decide by ``logit > 0``."""
+RESUME_MUST_MATCH = ("model", "candidates", "min_corr")
+"""Arguments that decide which pairs a run trains on: ``--resume`` refuses a checkpoint made with other values."""
 
 
 class Schedule:
@@ -108,95 +118,32 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bo
     return metrics.summarize(rows)
 
 
-def save_checkpoint(path: Path, net, opt, sched: Schedule, it: int, best: float, rng: np.random.Generator,
-                    args: dict, extra: dict | None = None) -> None:
-    state = {
-        "epoch": it,
-        "iteration": it,
-        "state_dict": net.state_dict(),
-        "best_acc": best,
-        "optimizer": opt.state_dict(),
-        "scheduler": sched.state_dict(),
-        "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
-                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
-        "args": args,
-    }
-    if extra:
-        state.update(extra)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
+@dataclass
+class TrainData:
+    """The training pairs of every ``--train`` file, how a batch draws from them, and the validation pairs."""
+
+    datasets: list[CorrespondenceDataset]
+    index: list[tuple[int, int]]
+    probs: np.ndarray | None
+    val_pairs: list[dict]
+
+    def batch(self, size: int, num_corr: int | None, rng: np.random.Generator, device: torch.device) -> dict:
+        """``size`` distinct pairs drawn by ``probs`` (uniform over all pairs without), collated on ``device``."""
+        picks = rng.choice(len(self.index), size=min(size, len(self.index)), replace=False, p=self.probs)
+        items = [self.datasets[self.index[k][0]][self.index[k][1]] for k in picks]
+        return _to(collate(items, num_corr, rng), device)
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--model", required=True, choices=["lecot", "oanet", "cne"])
-    p.add_argument("--train", nargs="+", type=Path, required=True, help="one or more OANet hdf5 dumps")
-    p.add_argument("--train-weights", nargs="+", type=float, default=None,
-                   help="sampling weight of each --train file (default: uniform over all pairs)")
-    p.add_argument("--val", type=Path, default=None)
-    p.add_argument("--iters", type=int, required=True)
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--num-corr", type=int, default=None, help="subsample every pair to at most this many")
-    p.add_argument("--candidates", choices=["nn", "ratio-mutual"], default="nn",
-                   help="train and validate on every 1-NN correspondence (the papers) or only on those passing ratio "
-                        "0.8 and the mutual check (what the localization matcher gives a pruner)")
-    p.add_argument("--min-corr", type=int, default=None,
-                   help="drop training pairs with fewer correspondences (default: the network's minimum, x2)")
-    p.add_argument("--val-decision", choices=["residual", "logit", "residual_or_logit"], default=None,
-                   help="LeCoT's inlier decision during validation (default: the paper's residual rule with --candidates "
-                        "nn, as every earlier period; the matcher's default decision with ratio-mutual)")
-    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--amp", action="store_true",
-                   help="mixed precision: CUDA fp16 autocast with a GradScaler; CPU bf16 autocast (needs bf16 units)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=Path("runs/train"))
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--geo-warmup", type=int, default=20000, help="iteration at which the geometric loss starts")
-    p.add_argument("--schedule", choices=["released", "constant"], default=None,
-                   help="default: released for lecot, constant for oanet/cne")
-    p.add_argument("--no-scale-schedule", action="store_true",
-                   help="use the released iteration numbers (100k warm-up, 200k/400k) instead of scaling to --iters")
-    p.add_argument("--val-every", type=int, default=1000)
-    p.add_argument("--val-metric", choices=VAL_METRICS, default="mAP20_noransac",
-                   help="model_best.pth criterion: mAP20 without RANSAC (released) or mAP5 with RANSAC "
-                        "(what the localization and pose tables use)")
-    p.add_argument("--val-pairs", type=int, default=None, help="validate on about K pairs spread evenly over the file")
-    p.add_argument("--val-num-corr", type=int, default=None, help="subsample validation pairs to this many")
-    p.add_argument("--save-every", type=int, default=1000)
-    p.add_argument("--log-every", type=int, default=10)
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--resume", type=Path, default=None, help="checkpoint.pth to continue from")
-    p.add_argument("--init", type=Path, default=None,
-                   help="start from these weights (a training checkpoint or a bundled .pth) with a fresh optimizer "
-                        "and schedule, i.e. fine-tune")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this wall time")
-    p.add_argument("--stop-at", type=int, default=None,
-                   help="interrupt at this iteration (checkpointed; continue with --resume and the same --iters)")
-    p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
-
-
-def train(a) -> dict:
-    """Run training; returns a summary dict (iterations done, best validation mAP20, wall time)."""
-    if a.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda was requested but no CUDA GPU is available (torch.cuda.is_available() "
-                         "is False); use --device cpu")
-    if a.amp and a.device == "cpu" and not cpu_has_bf16():
-        raise SystemExit("--amp on --device cpu needs a CPU with bf16 units (AVX512-BF16 or AMX); this one has "
-                         "none, so train in fp32 (drop --amp)")
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    device = torch.device(a.device)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
-    a.out.mkdir(parents=True, exist_ok=True)
-
-    net = build_model(a.model).to(device)
+def resolve_min_corr(a, net) -> int:
+    """``--min-corr``, by default twice the network's minimum number of correspondences; below it is refused."""
     min_points = getattr(net, "min_points", 1)
     if a.min_corr is not None and a.min_corr < min_points:
         raise SystemExit(f"--min-corr {a.min_corr}: {a.model} needs at least {min_points} correspondences per pair")
-    min_corr = a.min_corr if a.min_corr is not None else 2 * min_points
+    return a.min_corr if a.min_corr is not None else 2 * min_points
+
+
+def load_data(a, min_corr: int) -> TrainData:
+    """The ``--train`` files restricted to ``--candidates``, their sampling weights, and ``--val`` thinned."""
     datasets = [CorrespondenceDataset(f, virtual=a.model != "cne", candidates=a.candidates, min_corr=min_corr)
                 for f in a.train]
     for f, ds in zip(a.train, datasets):
@@ -210,149 +157,314 @@ def train(a) -> dict:
             raise SystemExit("give one --train-weights value per --train file")
         probs = np.array([a.train_weights[d] / len(datasets[d]) for d, _ in index])
         probs = probs / probs.sum()
-    val_decision = a.val_decision or ("residual" if a.candidates == "nn" else LeCoT.default_conf["decision"])
     val_pairs = read_pairs(a.val) if a.val else []
     if a.val_pairs and len(val_pairs) > a.val_pairs:
         val_pairs = val_pairs[:: math.ceil(len(val_pairs) / a.val_pairs)]
+    return TrainData(datasets, index, probs, val_pairs)
+
+
+@dataclass
+class State:
+    """What a checkpoint holds: network, optimizer, schedule, GradScaler, batch RNG, iteration and best scores."""
+
+    net: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: Schedule
+    scaler: torch.amp.GradScaler | None
+    rng: np.random.Generator
+    it: int = 0
+    best: float = -1.0
+    best_f: float = -1.0
+
+    def save(self, path: Path, args: dict) -> None:
+        """Write the checkpoint atomically (a temporary file renamed over ``path``)."""
+        state = {
+            "epoch": self.it,
+            "iteration": self.it,
+            "state_dict": self.net.state_dict(),
+            "best_acc": self.best,
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
+            "args": args,
+            "best_fscore": self.best_f,
+        }
+        if self.scaler is not None:
+            state["scaler"] = self.scaler.state_dict()
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+
+def build_state(a, net, device: torch.device, min_corr: int) -> State:
+    """Adam, the schedule and (CUDA ``--amp``) a GradScaler; then ``--init`` weights or the ``--resume`` state."""
     opt = torch.optim.Adam(net.parameters(), lr=a.lr, weight_decay=0)
     sched = Schedule(a.schedule or ("released" if a.model == "lecot" else "constant"), a.lr, a.iters,
                      scale=not a.no_scale_schedule)
     scaler = torch.amp.GradScaler("cuda") if a.amp and a.device == "cuda" else None
-    cpu_amp = a.amp and a.device == "cpu"
-    loss_fn = LOSSES[a.model]
-    start, best, best_f = 0, -1.0, -1.0
-    if a.init and a.resume:
-        raise SystemExit("give --init (fine-tune from weights) or --resume (continue a run), not both")
+    state = State(net, opt, sched, scaler, np.random.default_rng(a.seed))
     if a.init:
         if not a.init.exists():
             raise SystemExit(f"--init {a.init}: no such file")
         net.load_state_dict(load_model(a.model, a.init).state_dict())
     if a.resume:
         ck = torch.load(a.resume, map_location=device, weights_only=False)
+        check_resume_args(a, ck.get("args", {}), min_corr, 2 * getattr(net, "min_points", 1))
         net.load_state_dict(ck["state_dict"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
-        rng.bit_generator.state = ck["rng"]["numpy"]
+        state.rng.bit_generator.state = ck["rng"]["numpy"]
         torch.set_rng_state(ck["rng"]["torch"])
         if ck["rng"].get("cuda") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(ck["rng"]["cuda"])
         if scaler is not None and ck.get("scaler"):
             scaler.load_state_dict(ck["scaler"])
-        start, best = int(ck["iteration"]), float(ck["best_acc"])
-        best_f = float(ck.get("best_fscore", -1.0))
+        state.it, state.best = int(ck["iteration"]), float(ck["best_acc"])
+        state.best_f = float(ck.get("best_fscore", -1.0))
+    return state
 
-    args_rec = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v] if isinstance(v, list) else v)
-                for k, v in vars(a).items()}
-    log_path = a.out / "log.csv"
-    new_log = not log_path.exists() or start == 0
-    logf = open(log_path, "w" if new_log else "a", newline="")
-    log = csv.DictWriter(logf, fieldnames=CSV_FIELDS)
-    if new_log:
-        log.writeheader()
 
+def check_resume_args(a, stored: dict, min_corr: int, default_min_corr: int) -> None:
+    """Refuse ``--resume`` when the checkpoint was trained with another model, candidates or ``--min-corr``.
+
+    A checkpoint that predates a recorded value holds that argument's default (``nn``; twice the minimum).
+    """
+    given = {"model": a.model, "candidates": a.candidates, "min_corr": min_corr}
+    defaults = {"model": a.model, "candidates": "nn", "min_corr": default_min_corr}
+    for key in RESUME_MUST_MATCH:
+        was = stored.get(key)
+        was = defaults[key] if was is None else was
+        if was != given[key]:
+            flag = "--" + key.replace("_", "-")
+            raise SystemExit(f"--resume {a.resume}: the checkpoint was trained with {flag} {was}, this command "
+                             f"gives {flag} {given[key]}; resume with {flag} {was}, or start a new run "
+                             f"(--init to start from its weights)")
+
+
+def train_step(state: State, a, batch: dict, loss_fn) -> tuple[float | None, dict, str]:
+    """One optimizer step at ``state.it``: ``(loss, parts, "")``, or ``(None, {}, why)`` for a skipped step.
+
+    A step whose loss or gradients are not finite, or whose eigen-solver fails, leaves the weights as they are
+    (as in OANet). ``--amp`` runs the network under fp16 autocast with a GradScaler on CUDA, bf16 on the CPU.
+    """
+    net, opt, scaler = state.net, state.opt, state.scaler
+    for g in opt.param_groups:
+        g["lr"] = state.sched.lr(state.it)
+    opt.zero_grad(set_to_none=True)
+    try:
+        if scaler is not None:
+            with torch.autocast("cuda", dtype=torch.float16):
+                out = forward(net, a.model, batch)
+                loss, parts = loss_fn(out, batch, state.it, a.geo_warmup)
+            scaler.scale(loss).backward()
+            scaler.unscale_(opt)
+        else:
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=a.amp and a.device == "cpu"):
+                out = forward(net, a.model, batch)
+            loss, parts = loss_fn(_float(out), batch, state.it, a.geo_warmup)
+            loss.backward()
+    except (RuntimeError, torch.linalg.LinAlgError) as e:
+        opt.zero_grad(set_to_none=True)
+        return None, {}, f"{type(e).__name__}: {str(e)[:120]}"
+    if not torch.isfinite(loss) or any(p.grad is not None and not torch.isfinite(p.grad).all()
+                                       for p in net.parameters()):
+        opt.zero_grad(set_to_none=True)
+        return None, {}, ""
+    if scaler is not None:
+        scaler.step(opt)
+        scaler.update()
+    else:
+        opt.step()
+    return float(loss.detach()), parts, ""
+
+
+class Log:
+    """``log.csv``: the training loss averaged over ``--log-every`` steps, and one row per validation.
+
+    A resumed run appends to the file; a run from iteration 0 starts it afresh.
+    """
+
+    def __init__(self, path: Path, append: bool):
+        new = not (append and path.exists())
+        self.file = open(path, "w" if new else "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=CSV_FIELDS)
+        if new:
+            self.writer.writeheader()
+        self._reset()
+
+    def _reset(self) -> None:
+        self.loss, self.parts, self.n, self.skipped = 0.0, {}, 0, 0
+
+    def add(self, loss: float | None, parts: dict) -> None:
+        if loss is None:
+            self.skipped += 1
+            return
+        self.loss += loss
+        for k, v in parts.items():
+            self.parts[k] = self.parts.get(k, 0.0) + v
+        self.n += 1
+
+    def write_train(self, it: int, lr: float, elapsed: float) -> float:
+        """Write the mean of the steps since the last row (NaN if all were skipped); returns it."""
+        n = max(self.n, 1)
+        mean = self.loss / n if self.n else float("nan")
+        self.row({"iteration": it, "loss": mean, "cls": self.parts.get("cls", 0.0) / n,
+                  "geo": (self.parts.get("geo", 0.0) + self.parts.get("ess", 0.0)) / n, "lr": lr,
+                  "skipped": self.skipped, "elapsed_s": round(elapsed, 1)})
+        self._reset()
+        return mean
+
+    def row(self, row: dict) -> None:
+        self.writer.writerow(row)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def validate_and_select(state: State, a, val_pairs: list[dict], log: Log, record: dict, elapsed: float) -> str:
+    """Validate at ``state.it``, log the row, keep ``model_best.pth`` on (``--val-metric``, F-score); a summary."""
+    if not val_pairs:
+        return ""
+    m = validate(state.net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac",
+                 candidates=a.candidates, decision=VAL_DECISION[a.candidates])
+    log.row({"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": state.it, "lr": state.sched.lr(state.it - 1),
+             "elapsed_s": round(elapsed, 1), "val_mAP5": m["mAP5_noransac"], "val_mAP20": m["mAP20_noransac"],
+             "val_precision": m["precision"], "val_recall": m["recall"], "val_fscore": m["fscore"]})
+    if (m[a.val_metric], m["fscore"]) > (state.best, state.best_f):
+        state.best, state.best_f = m[a.val_metric], m["fscore"]
+        state.save(a.out / "model_best.pth", record)
+    return (f"[{state.it}] val mAP5 {100 * m['mAP5_noransac']:.2f} mAP20 {100 * m['mAP20_noransac']:.2f} "
+            f"P {100 * m['precision']:.1f} R {100 * m['recall']:.1f} "
+            + (f"mAP5-RANSAC {100 * m['mAP5_ransac']:.2f} " if "mAP5_ransac" in m else "")
+            + f"(best {a.val_metric} {100 * state.best:.2f})")
+
+
+def check_device(a) -> None:
+    """Refuse ``--device cuda`` without a GPU and CPU ``--amp`` without bf16 units, naming the option."""
+    if a.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda was requested but no CUDA GPU is available (torch.cuda.is_available() "
+                         "is False); use --device cpu")
+    if a.amp and a.device == "cpu" and not cpu_has_bf16():
+        raise SystemExit("--amp on --device cpu needs a CPU with bf16 units (AVX512-BF16 or AMX); this one has "
+                         "none, so train in fp32 (drop --amp)")
+    if a.init and a.resume:
+        raise SystemExit("give --init (fine-tune from weights) or --resume (continue a run), not both")
+
+
+def args_record(a, min_corr: int) -> dict:
+    """The arguments as stored in a checkpoint (paths as strings, ``--min-corr`` as applied)."""
+    rec = {k: (str(v) if isinstance(v, Path) else [str(x) for x in v] if isinstance(v, list) else v)
+           for k, v in vars(a).items()}
+    rec["min_corr"] = min_corr
+    return rec
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", required=True, choices=["lecot", "oanet", "cne"])
+    p.add_argument("--train", nargs="+", type=Path, required=True, help="one or more OANet hdf5 dumps")
+    p.add_argument("--train-weights", nargs="+", type=float, default=None,
+                   help="sampling weight of each --train file (default: uniform over all pairs)")
+    p.add_argument("--val", type=Path, default=None)
+    p.add_argument("--iters", type=int, required=True)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--num-corr", type=int, default=None, help="subsample every pair to at most this many")
+    p.add_argument("--candidates", choices=sorted(VAL_DECISION), default="nn",
+                   help="train and validate on every 1-NN correspondence (the papers) or only on those passing "
+                        f"ratio {RATIO_THRESHOLD} and the mutual check (what the localization matcher gives a "
+                        "pruner); LeCoT validates with the paper's residual rule on the first and with the "
+                        "matcher's default decision on the second")
+    p.add_argument("--min-corr", type=int, default=None,
+                   help="drop training pairs with fewer correspondences (default: the network's minimum, x2)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--amp", action="store_true",
+                   help="mixed precision: CUDA fp16 autocast with a GradScaler; CPU bf16 autocast (needs bf16 units)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("runs/train"))
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--geo-warmup", type=int, default=20000, help="iteration at which the geometric loss starts")
+    p.add_argument("--schedule", choices=["released", "constant"], default=None,
+                   help="default: released for lecot, constant for oanet/cne (as each was released)")
+    p.add_argument("--no-scale-schedule", action="store_true",
+                   help="use the released iteration numbers (100k warm-up, 200k/400k) instead of scaling to --iters")
+    p.add_argument("--val-every", type=int, default=1000)
+    p.add_argument("--val-metric", choices=VAL_METRICS, default="mAP20_noransac",
+                   help="model_best.pth criterion: mAP20 without RANSAC (released) or mAP5 with RANSAC "
+                        "(what the localization and pose tables use)")
+    p.add_argument("--val-pairs", type=int, default=None, help="validate on about K pairs spread evenly over the file")
+    p.add_argument("--val-num-corr", type=int, default=None, help="subsample validation pairs to this many")
+    p.add_argument("--save-every", type=int, default=1000)
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--resume", type=Path, default=None,
+                   help="checkpoint.pth to continue from (with the same --model, --candidates and --min-corr)")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from these weights (a training checkpoint or a bundled .pth) with a fresh optimizer "
+                        "and schedule, i.e. fine-tune")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this wall time")
+    p.add_argument("--stop-at", type=int, default=None,
+                   help="interrupt at this iteration (checkpointed; continue with --resume and the same --iters)")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def train(a) -> dict:
+    """Run training; returns a summary dict (iterations done, best validation score, wall time, early stop)."""
+    check_device(a)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    device = torch.device(a.device)
+    torch.manual_seed(a.seed)
+    a.out.mkdir(parents=True, exist_ok=True)
+    net = build_model(a.model).to(device)
+    min_corr = resolve_min_corr(a, net)
+    data = load_data(a, min_corr)
+    state = build_state(a, net, device, min_corr)
+    record = args_record(a, min_corr)
+    log = Log(a.out / "log.csv", append=state.it > 0)
+    loss_fn = LOSSES[a.model]
     t0 = time.time()
     net.train()
-    acc_loss, acc_parts, acc_n, skipped = 0.0, {}, 0, 0
-    it = start
-    bar = tqdm(total=a.iters, initial=start, disable=a.no_progress, desc=a.model, dynamic_ncols=True)
+    bar = tqdm(total=a.iters, initial=state.it, disable=a.no_progress, desc=a.model, dynamic_ncols=True)
 
-    def ckpt_extra():
-        extra = {"best_fscore": best_f}
-        if scaler is not None:
-            extra["scaler"] = scaler.state_dict()
-        return extra
-
-    def run_val(it_done: int) -> None:
-        nonlocal best, best_f
-        if not val_pairs:
-            return
-        m = validate(net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac",
-                     candidates=a.candidates, decision=val_decision)
-        row = {"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": it_done, "lr": sched.lr(it_done - 1),
-               "elapsed_s": round(time.time() - t0, 1),
-               "val_mAP5": m["mAP5_noransac"], "val_mAP20": m["mAP20_noransac"], "val_precision": m["precision"],
-               "val_recall": m["recall"], "val_fscore": m["fscore"]}
-        log.writerow(row)
-        logf.flush()
-        if (m[a.val_metric], m["fscore"]) > (best, best_f):
-            best, best_f = m[a.val_metric], m["fscore"]
-            save_checkpoint(a.out / "model_best.pth", net, opt, sched, it_done, best, rng, args_rec, ckpt_extra())
-        bar.write(f"[{it_done}] val mAP5 {100 * m['mAP5_noransac']:.2f} mAP20 {100 * m['mAP20_noransac']:.2f} "
-                  f"P {100 * m['precision']:.1f} R {100 * m['recall']:.1f} "
-                  + (f"mAP5-RANSAC {100 * m['mAP5_ransac']:.2f} " if "mAP5_ransac" in m else "")
-                  + f"(best {a.val_metric} {100 * best:.2f})")
+    def select() -> None:
+        message = validate_and_select(state, a, data.val_pairs, log, record, time.time() - t0)
+        if message:
+            bar.write(message)
 
     stopped = False
-    while it < a.iters:
+    while state.it < a.iters:
         if (a.max_minutes is not None and (time.time() - t0) > 60 * a.max_minutes) or (
-                a.stop_at is not None and it >= a.stop_at):
+                a.stop_at is not None and state.it >= a.stop_at):
             stopped = True
             break
-        lr = sched.lr(it)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        picks = rng.choice(len(index), size=min(a.batch, len(index)), replace=False, p=probs)
-        items = [datasets[index[k][0]][index[k][1]] for k in picks]
-        batch = _to(collate(items, a.num_corr, rng), device)
-        opt.zero_grad(set_to_none=True)
-        ok = True
-        try:
-            if scaler is not None:
-                with torch.autocast("cuda", dtype=torch.float16):
-                    out = forward(net, a.model, batch)
-                    loss, parts = loss_fn(out, batch, it, a.geo_warmup)
-                scaler.scale(loss).backward()
-                scaler.unscale_(opt)
-            else:
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu_amp):
-                    out = forward(net, a.model, batch)
-                loss, parts = loss_fn(_float(out), batch, it, a.geo_warmup)
-                loss.backward()
-        except (RuntimeError, torch.linalg.LinAlgError) as e:
-            bar.write(f"[{it}] step skipped: {type(e).__name__}: {str(e)[:120]}")
-            ok, loss, parts = False, torch.tensor(float("nan")), {}
-        if ok and (not torch.isfinite(loss) or any(
-                p.grad is not None and not torch.isfinite(p.grad).all() for p in net.parameters())):
-            ok = False
-        if ok:
-            if scaler is not None:
-                scaler.step(opt)
-                scaler.update()
-            else:
-                opt.step()
-            acc_loss += float(loss.detach())
-            for k, v in parts.items():
-                acc_parts[k] = acc_parts.get(k, 0.0) + v
-            acc_n += 1
-        else:
-            skipped += 1
-            opt.zero_grad(set_to_none=True)
-        it += 1
+        batch = data.batch(a.batch, a.num_corr, state.rng, device)
+        loss, parts, why = train_step(state, a, batch, loss_fn)
+        if why:
+            bar.write(f"[{state.it}] step skipped: {why}")
+        log.add(loss, parts)
+        state.it += 1
         bar.update(1)
-        if it % a.log_every == 0 or it == a.iters:
-            n = max(acc_n, 1)
-            log.writerow({"iteration": it, "loss": acc_loss / n if acc_n else float("nan"),
-                          "cls": acc_parts.get("cls", 0.0) / n,
-                          "geo": (acc_parts.get("geo", 0.0) + acc_parts.get("ess", 0.0)) / n, "lr": lr,
-                          "skipped": skipped, "elapsed_s": round(time.time() - t0, 1)})
-            logf.flush()
-            bar.set_postfix(loss=f"{acc_loss / n:.4f}", lr=f"{lr:.2e}")
-            acc_loss, acc_parts, acc_n, skipped = 0.0, {}, 0, 0
-        if it % a.val_every == 0 or it == a.iters:
-            run_val(it)
-        if it % a.save_every == 0 or it == a.iters:
-            save_checkpoint(a.out / "checkpoint.pth", net, opt, sched, it, best, rng, args_rec, ckpt_extra())
+        if state.it % a.log_every == 0 or state.it == a.iters:
+            lr = state.sched.lr(state.it - 1)
+            mean = log.write_train(state.it, lr, time.time() - t0)
+            bar.set_postfix(loss=f"{0.0 if math.isnan(mean) else mean:.4f}", lr=f"{lr:.2e}")
+        if state.it % a.val_every == 0 or state.it == a.iters:
+            select()
+        if state.it % a.save_every == 0 or state.it == a.iters:
+            state.save(a.out / "checkpoint.pth", record)
     if stopped:
-        bar.write(f"stopping at iteration {it} (--max-minutes {a.max_minutes}, --stop-at {a.stop_at})")
-        if it % a.val_every:
-            run_val(it)
-        save_checkpoint(a.out / "checkpoint.pth", net, opt, sched, it, best, rng, args_rec, ckpt_extra())
+        bar.write(f"stopping at iteration {state.it} (--max-minutes {a.max_minutes}, --stop-at {a.stop_at})")
+        if state.it % a.val_every:
+            select()
+        state.save(a.out / "checkpoint.pth", record)
     bar.close()
-    logf.close()
+    log.close()
     if not (a.out / "model_best.pth").exists():
-        save_checkpoint(a.out / "model_best.pth", net, opt, sched, it, best, rng, args_rec, ckpt_extra())
-    wall = time.time() - t0
-    summary = {"iterations": it, "best_acc": best, "wall_s": wall, "stopped_early": stopped}
+        state.save(a.out / "model_best.pth", record)
+    summary = {"iterations": state.it, "best_acc": state.best, "wall_s": time.time() - t0, "stopped_early": stopped}
     print(f"done: {summary}", file=sys.stderr)
     return summary
 
