@@ -2,8 +2,9 @@
 
 ``python -m loc_pipeline.bench.amp --data kitti2_val.h5 [--weights W] [--n 2000] [--every 10] [--threads 1]``
 prints both timings (median of ``--repeats`` calls, after a warm-up) and the share of candidates whose
-paper-rule decision (residual to E below 1e-4) is the same under ``torch.autocast("cpu", torch.bfloat16)``
-as in fp32, over every ``--every``-th pair of an OANet-format dump. On a CPU without bf16 units it says so.
+paper-rule decision (residual to E below ``matchers.protocol.GT_INLIER_THRESHOLD``) is the same under
+``torch.autocast("cpu", torch.bfloat16)`` as in fp32, over every ``--every``-th pair of an OANet-format dump.
+On a CPU without bf16 units it says so.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from matchers.protocol import GT_INLIER_THRESHOLD
 from matchers.training.data import read_pairs
 from matchers.training.evaluate import load_model
 from matchers.training.train import cpu_has_bf16
@@ -35,6 +37,20 @@ def time_per_pair(net, xs: torch.Tensor, amp: bool, repeats: int) -> float:
     return statistics.median(times)
 
 
+def agreement(net, pairs: list[dict], amp: tuple[bool, bool] = (False, True)) -> tuple[int, int, float]:
+    """Candidates whose paper-rule decision is the same under the two precisions ``amp`` (fp32, bf16 autocast):
+    ``(agreeing, total, largest share differing in one pair)``."""
+    agree = total = 0
+    worst = 0.0
+    for pair in pairs:
+        x = torch.from_numpy(np.ascontiguousarray(pair["xs"].reshape(-1, 4), np.float32))[None, None]
+        da, db = (forward(net, x, on)["residuals"][0].float() < GT_INLIER_THRESHOLD for on in amp)
+        agree += int((da == db).sum())
+        total += da.numel()
+        worst = max(worst, float((da != db).float().mean()))
+    return agree, total, worst
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, required=True, help="OANet-format dump (loc_pipeline.dump)")
@@ -52,15 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     pairs = read_pairs(a.data)[:: a.every]
     xs = torch.from_numpy(np.ascontiguousarray(pairs[0]["xs"].reshape(-1, 4)[: a.n], np.float32))[None, None]
     t32, t16 = (time_per_pair(net, xs, amp, a.repeats) for amp in (False, True))
-    agree = total = 0
-    worst = 0.0
-    for pair in pairs:
-        x = torch.from_numpy(np.ascontiguousarray(pair["xs"].reshape(-1, 4), np.float32))[None, None]
-        d32 = forward(net, x, False)["residuals"][0] < 1e-4
-        d16 = forward(net, x, True)["residuals"][0].float() < 1e-4
-        agree += int((d32 == d16).sum())
-        total += d32.numel()
-        worst = max(worst, float((d32 != d16).float().mean()))
+    agree, total, worst = agreement(net, pairs)
     print(f"LeCoT, N = {xs.shape[2]}, {a.threads} thread(s): fp32 {1000 * t32:.0f} ms, bf16 autocast "
           f"{1000 * t16:.0f} ms ({t32 / t16:.2f}x)")
     print(f"decisions agree on {100 * agree / total:.2f} % of {total} candidates over {len(pairs)} pairs of "
