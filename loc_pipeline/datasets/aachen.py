@@ -141,49 +141,12 @@ def prepare(name: str, data_dir: Path, work_dir: Path, **options) -> list[Split]
     """
     if name not in VERSIONS:
         raise DatasetError(f"unknown Aachen version '{name}'; available: {', '.join(VERSIONS)}")
-    spec = VERSIONS[name]
-    root = Path(data_dir or spec["default_dir"])
+    root = Path(data_dir or VERSIONS[name]["default_dir"])
     work_dir = Path(work_dir)
-    if not root.exists():
-        raise _missing(name, root, f"dataset folder {root} not found")
-    image_dir = root / "images_upright"
-    if not image_dir.is_dir():
-        legacy = root / "images" / "images_upright"
-        hint = f" (found {legacy}: move it to {image_dir}, hloc's layout since 2023)" if legacy.is_dir() else ""
-        raise _missing(name, root, f"image folder {image_dir} not found{hint}")
-    if not list((root / "queries").glob("*_time_queries_with_intrinsics.txt")):
-        raise _missing(name, root, f"no {root}/queries/*_time_queries_with_intrinsics.txt query list")
-    intrinsics = _first_existing(root, spec["intrinsics"])
-    nvm_path = root / spec["nvm"]
-    model_dir = root / spec["model"] if spec["model"] else None
-    tracks_from_nvm = None
-    if model_dir is not None and ((model_dir / "images.bin").exists() or (model_dir / "images.txt").exists()):
-        reference = model_dir
-    elif nvm_path.exists():
-        reference = convert_nvm(nvm_path, intrinsics, image_dir, work_dir / f"{name}-reference")
-        tracks_from_nvm = nvm_path
-    else:
-        wanted = f"{model_dir}/images.bin or {nvm_path}" if model_dir else str(nvm_path)
-        raise _missing(name, root, f"reference model not found ({wanted})")
-    rec = pycolmap.Reconstruction(str(reference))
-    db_names = sorted(im.name for im in rec.images.values())
-    if not db_names:
-        raise DatasetError(f"{reference}: reference model has no images")
-    absent = [n for n in db_names if not (image_dir / n).exists()]
-    if absent:
-        raise _missing(name, root, f"{len(absent)} of {len(db_names)} database images of {reference} are missing "
-                                   f"from {image_dir} (e.g. {absent[0]})")
-    queries, conditions = layout.read_queries(root)
-    absent = [q for q, _ in queries if not (image_dir / q).exists()]
-    if absent:
-        raise _missing(name, root, f"{len(absent)} of {len(queries)} query images are missing from {image_dir} "
-                                   f"(e.g. {absent[0]})")
-    basenames = [q.split("/")[-1] for q, _ in queries]
-    if len(set(basenames)) != len(basenames):
-        dup = next(b for b in basenames if basenames.count(b) > 1)
-        raise DatasetError(f"{root}/queries: two queries share the basename {dup}; the results format cannot "
-                           "tell them apart")
-
+    image_dir = _check_layout(name, root)
+    reference, tracks_from_nvm = _reference(name, root, image_dir, work_dir)
+    db_names = _db_names(name, root, reference, image_dir)
+    queries, conditions = _queries(name, root, image_dir)
     pairs_db = options.get("pairs_db")
     if pairs_db is not None:
         if not Path(pairs_db).exists():
@@ -192,26 +155,8 @@ def prepare(name: str, data_dir: Path, work_dir: Path, **options) -> list[Split]
     elif len(db_names) > NUM_COVISIBLE + 1:
         pairs_db = covisibility_pairs(reference, work_dir / f"{name}-pairs-db-covis{NUM_COVISIBLE}.txt",
                                       NUM_COVISIBLE, tracks_from_nvm)
-    pairs_loc = options.get("pairs_loc")
-    if pairs_loc is not None:
-        pairs_loc = Path(pairs_loc)
-        if not pairs_loc.exists():
-            raise DatasetError(f"option pairs_loc: {pairs_loc} not found")
-        retrieved = parse_retrieval(pairs_loc)
-        without = [q for q, _ in queries if q not in retrieved]
-        if without:
-            raise DatasetError(f"option pairs_loc: {pairs_loc} has no pairs for {len(without)} of {len(queries)} "
-                               f"queries (e.g. {without[0]}); names must be relative to {image_dir}")
-    elif len(db_names) > MAX_EXHAUSTIVE_DB:
-        raise DatasetError(
-            f"{name}: {len(db_names)} database images is too many to pair every query with every one; give a "
-            "retrieval pairs file with --pairs-loc (config key pairs.loc.file), e.g. hloc's "
-            f"pairs/{'aachen' if name == 'aachen' else 'aachen_v1.1'}/pairs-query-netvlad50.txt from the "
-            "Hierarchical-Localization repository")
-
-    gt = None
-    if options.get("gt") is not None:
-        gt = read_poses(Path(options["gt"]))
+    pairs_loc = _pairs_loc(name, options.get("pairs_loc"), queries, db_names, image_dir)
+    gt = read_poses(Path(options["gt"])) if options.get("gt") is not None else None
     extra = {"version": name, "data_dir": str(root)}
     if gt is None:
         benchmark = "Aachen Day-Night" if name == "aachen" else "Aachen Day-Night v1.1"
@@ -222,3 +167,79 @@ def prepare(name: str, data_dir: Path, work_dir: Path, **options) -> list[Split]
     return [Split(name=name, image_dir=image_dir, reference_model=Path(reference), db_names=db_names,
                   queries=queries, conditions=conditions, gt=gt, thresholds=AACHEN_THRESHOLDS,
                   pairs_db=pairs_db, pairs_loc=pairs_loc, extra=extra)]
+
+
+def _check_layout(name: str, root: Path) -> Path:
+    """The image folder of hloc's Aachen layout under ``root``; the first missing piece refused by name."""
+    if not root.exists():
+        raise _missing(name, root, f"dataset folder {root} not found")
+    image_dir = root / "images_upright"
+    if not image_dir.is_dir():
+        legacy = root / "images" / "images_upright"
+        hint = f" (found {legacy}: move it to {image_dir}, hloc's layout since 2023)" if legacy.is_dir() else ""
+        raise _missing(name, root, f"image folder {image_dir} not found{hint}")
+    if not list((root / "queries").glob("*_time_queries_with_intrinsics.txt")):
+        raise _missing(name, root, f"no {root}/queries/*_time_queries_with_intrinsics.txt query list")
+    return image_dir
+
+
+def _reference(name: str, root: Path, image_dir: Path, work_dir: Path) -> tuple[Path, Path | None]:
+    """The COLMAP reference model (converted from the NVM file when there is none) and the NVM file whose tracks
+    give the covisibility pairs (None for a COLMAP model)."""
+    spec = VERSIONS[name]
+    nvm_path = root / spec["nvm"]
+    model_dir = root / spec["model"] if spec["model"] else None
+    if model_dir is not None and ((model_dir / "images.bin").exists() or (model_dir / "images.txt").exists()):
+        return model_dir, None
+    if nvm_path.exists():
+        intrinsics = _first_existing(root, spec["intrinsics"])
+        return convert_nvm(nvm_path, intrinsics, image_dir, work_dir / f"{name}-reference"), nvm_path
+    wanted = f"{model_dir}/images.bin or {nvm_path}" if model_dir else str(nvm_path)
+    raise _missing(name, root, f"reference model not found ({wanted})")
+
+
+def _db_names(name: str, root: Path, reference: Path, image_dir: Path) -> list[str]:
+    rec = pycolmap.Reconstruction(str(reference))
+    db_names = sorted(im.name for im in rec.images.values())
+    if not db_names:
+        raise DatasetError(f"{reference}: reference model has no images")
+    absent = [n for n in db_names if not (image_dir / n).exists()]
+    if absent:
+        raise _missing(name, root, f"{len(absent)} of {len(db_names)} database images of {reference} are missing "
+                                   f"from {image_dir} (e.g. {absent[0]})")
+    return db_names
+
+
+def _queries(name: str, root: Path, image_dir: Path) -> tuple[list, dict[str, str]]:
+    queries, conditions = layout.read_queries(root)
+    absent = [q for q, _ in queries if not (image_dir / q).exists()]
+    if absent:
+        raise _missing(name, root, f"{len(absent)} of {len(queries)} query images are missing from {image_dir} "
+                                   f"(e.g. {absent[0]})")
+    basenames = [q.split("/")[-1] for q, _ in queries]
+    if len(set(basenames)) != len(basenames):
+        dup = next(b for b in basenames if basenames.count(b) > 1)
+        raise DatasetError(f"{root}/queries: two queries share the basename {dup}; the results format cannot "
+                           "tell them apart")
+    return queries, conditions
+
+
+def _pairs_loc(name: str, pairs_loc, queries: list, db_names: list[str], image_dir: Path) -> Path | None:
+    """The retrieval pairs file, checked to cover every query; None (exhaustive) only for small maps."""
+    if pairs_loc is not None:
+        pairs_loc = Path(pairs_loc)
+        if not pairs_loc.exists():
+            raise DatasetError(f"option pairs_loc: {pairs_loc} not found")
+        retrieved = parse_retrieval(pairs_loc)
+        without = [q for q, _ in queries if q not in retrieved]
+        if without:
+            raise DatasetError(f"option pairs_loc: {pairs_loc} has no pairs for {len(without)} of {len(queries)} "
+                               f"queries (e.g. {without[0]}); names must be relative to {image_dir}")
+        return pairs_loc
+    if len(db_names) > MAX_EXHAUSTIVE_DB:
+        raise DatasetError(
+            f"{name}: {len(db_names)} database images is too many to pair every query with every one; give a "
+            "retrieval pairs file with --pairs-loc (config key pairs.loc.file), e.g. hloc's "
+            f"pairs/{'aachen' if name == 'aachen' else 'aachen_v1.1'}/pairs-query-netvlad50.txt from the "
+            "Hierarchical-Localization repository")
+    return None
