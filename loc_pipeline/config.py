@@ -1,11 +1,17 @@
-"""Pipeline configuration: defaults, YAML files, ``--set dotted.key=value`` overrides, strict validation.
+"""Pipeline configuration: defaults, named matcher presets, YAML files, ``--set dotted.key=value`` overrides,
+strict validation.
 
 A key that does not exist, a value of the wrong type or out of range raises ConfigError naming the key.
-The ``matcher`` section is validated against the chosen matcher's own ``default_conf``.
+The ``matcher`` section is validated against the chosen matcher's own ``default_conf``. ``MATCHER_CONFS``
+holds the named matcher sections that ``--matcher NAME`` selects, as hloc's ``match_features.confs``.
+A YAML file may start from another one with ``extends: PATH`` (relative to its own folder): the base is applied
+first, then the file's own sections are merged into it key by key, except ``matcher``, which replaces the
+inherited matcher section as a whole (its keys depend on the matcher).
 """
 from __future__ import annotations
 
 import copy
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -13,9 +19,45 @@ import yaml
 
 import matchers
 from matchers.base import ConfigError, merge_strict
+from matchers.protocol import RATIO_THRESHOLD
+from matchers.pruner import PAPER_PROTOCOL
 
 from . import extract, localization, retrieval, triangulate
 from .runtime import executor
+
+logger = logging.getLogger("loc_pipeline")
+
+_PRUNER_CANDIDATES = {"weights": "bundled", "ratio_threshold": RATIO_THRESHOLD, "do_mutual_check": True,
+                      "small_input": "nn"}
+_PAPER_CANDIDATES = {"weights": "bundled", **PAPER_PROTOCOL}
+
+MATCHER_CONFS: dict[str, dict[str, Any]] = {
+    # hloc's NN-ratio: the 1-NN that pass Lowe's ratio test both ways and the mutual check (the default)
+    "NN-ratio": {"name": "nearest_neighbor", "ratio_threshold": RATIO_THRESHOLD, "distance_threshold": None,
+                 "do_mutual_check": True},
+    # hloc's NN-mutual: mutual nearest neighbours, no ratio test
+    "NN-mutual": {"name": "nearest_neighbor", "ratio_threshold": None, "distance_threshold": None,
+                  "do_mutual_check": True},
+    # the pruners on the NN-ratio matches, a set too small for the network kept unpruned (measured best for
+    # localization, docs/results.md); LeCoT keeps a candidate by its residual to E or by its first-block logit
+    "lecot": {"name": "lecot", **_PRUNER_CANDIDATES, "decision": "residual_or_logit"},
+    "oanet": {"name": "oanet", **_PRUNER_CANDIDATES},
+    "cne": {"name": "cne", **_PRUNER_CANDIDATES},
+    # the papers' protocol: every 1-NN match, no matches for a set too small for the network; LeCoT's paper
+    # keeps a candidate by its residual to E alone
+    "lecot-paper": {"name": "lecot", **_PAPER_CANDIDATES, "decision": "residual"},
+    "oanet-paper": {"name": "oanet", **_PAPER_CANDIDATES},
+    "cne-paper": {"name": "cne", **_PAPER_CANDIDATES},
+}
+"""Named matcher sections: ``--matcher NAME`` (or ``matcher_conf(NAME)``) starts the matcher section from one;
+the matcher's ``default_conf`` fills in the keys a preset leaves out, and ``--set matcher.KEY=VALUE`` overrides any."""
+
+MATCHER_ALIASES = {"nearest_neighbor": "NN-ratio"}
+"""Registry names that select a preset of another name: ``--matcher nearest_neighbor`` is the default NN-ratio."""
+
+MATCHER_HELP = ("matcher preset, which replaces the config's matcher section: " + ", ".join(MATCHER_CONFS)
+                + "; 'nearest_neighbor' is NN-ratio (ratio 0.8 and mutual check, the default config's matcher), "
+                  "'NN-mutual' the mutual check alone (loc_pipeline.config.MATCHER_CONFS)")
 
 DEFAULTS: dict[str, Any] = {
     "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},
@@ -23,7 +65,7 @@ DEFAULTS: dict[str, Any] = {
         "db": {"method": "auto", "num_matched": 20, "file": None},
         "loc": {"method": "auto", "num_matched": 50, "file": None},
     },
-    "matcher": {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True},
+    "matcher": dict(MATCHER_CONFS["NN-ratio"]),
     "match": {"batch_size": 1},
     "executor": dict(executor.DEFAULT_CONF),
     "retrieval": dict(retrieval.DEFAULT_CONF),
@@ -33,6 +75,17 @@ DEFAULTS: dict[str, Any] = {
     "device": "cpu",
     "dataset": None,
 }
+
+_PCA = "PCA whitening of the VLAD (measured with 300 descriptors per image, to 32 dimensions: Recall@10 0.85)"
+_DENSE = "dense RootSIFT VLAD lost two night queries of the embedded scene in localization"
+REMOVED: dict[str, tuple[Any, str]] = {
+    "retrieval.pca_whitening": (False, _PCA), "retrieval.pca_dim": (256, _PCA),
+    "retrieval.dense": (False, _DENSE), "retrieval.dense_max_side": (640, _DENSE), "retrieval.dense_step": (8, _DENSE),
+    "retrieval.dense_sizes": ([8, 12, 16], _DENSE), "retrieval.dense_pca_dim": (64, _DENSE),
+}
+"""Keys that configs held until they were measured no better (docs/results.md) and removed, with the value that
+was their default. A config that holds one at that value (an older manifest's, say) runs as it did; any other
+value is refused by name, since it asks for what no longer exists."""
 
 CHOICES = {
     "pairs.db.method": ("auto", "exhaustive", "poses", "covisibility", "vlad", "file"),
@@ -92,8 +145,24 @@ def _check_types(config: dict, defaults: dict, where: str = "") -> None:
             raise ConfigError(f"config key '{path}' must be > 0, got {value!r}")
 
 
+def without_removed(config: dict, where: str = "") -> dict:
+    """``config`` without the ``REMOVED`` keys that hold their former default; any other value is refused."""
+    out = dict(config)
+    for dotted, (default, why) in REMOVED.items():
+        section, key = dotted.split(".")
+        if not isinstance(out.get(section), dict) or key not in out[section]:
+            continue
+        if out[section][key] != default:
+            raise ConfigError(f"{where + ': ' if where else ''}config key '{dotted}' was removed ({why}; "
+                              "docs/results.md); delete it from the config")
+        logger.debug("ignoring the removed config key '%s' at its former default (%s)", dotted, where or "config")
+        out[section] = {k: v for k, v in out[section].items() if k != key}
+    return out
+
+
 def validate(config: dict) -> dict:
     """Fill defaults, refuse unknown keys, wrong types and out-of-range values; returns the resolved config."""
+    config = without_removed(config)
     matcher = dict(config.get("matcher") or {})
     rest = {k: v for k, v in config.items() if k != "matcher"}
     resolved = merge_strict({k: v for k, v in DEFAULTS.items() if k != "matcher"}, rest, "config")
@@ -113,28 +182,70 @@ def validate(config: dict) -> dict:
     return resolved
 
 
+def matcher_conf(preset: str) -> dict:
+    """A copy of the matcher section of ``preset`` (a name of ``MATCHER_CONFS`` or ``MATCHER_ALIASES``)."""
+    name = MATCHER_ALIASES.get(preset, preset)
+    if name not in MATCHER_CONFS:
+        raise ConfigError(f"unknown matcher preset '{preset}'; presets: {', '.join(MATCHER_CONFS)} "
+                          f"(and {', '.join(f'{a} = {b}' for a, b in MATCHER_ALIASES.items())})")
+    return copy.deepcopy(MATCHER_CONFS[name])
+
+
+def read_file(path: Path) -> dict:
+    """The mapping of sections of a YAML config file, as written (``extends`` not followed)."""
+    if not path.exists():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: invalid YAML: {err}") from err
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file must be a mapping of sections")
+    return data
+
+
+def _base_of(path: Path, data: dict, chain: tuple[Path, ...]) -> Path | None:
+    """The file that ``path`` extends (its ``extends`` key, relative to its folder), refusing a cycle or a
+    missing file by name."""
+    base = data.pop("extends", None)
+    if base is None:
+        return None
+    if not isinstance(base, str) or not base.strip():
+        raise ConfigError(f"{path}: 'extends' must be the path of a YAML file relative to {path.parent}, got {base!r}")
+    base_path = path.parent / base
+    if not base_path.is_file():
+        raise ConfigError(f"{path}: extends '{base}', but there is no such file ({base_path})")
+    if base_path.resolve() in (*chain, path.resolve()):
+        cycle = " -> ".join(str(p) for p in (*chain, path.resolve(), base_path.resolve()))
+        raise ConfigError(f"{path}: 'extends' makes a cycle: {cycle}")
+    return base_path
+
+
+def apply_file(config: dict, path: Path, chain: tuple[Path, ...] = ()) -> None:
+    """Apply the config file ``path`` to ``config`` in place, after the file it extends."""
+    data = read_file(path)
+    base = _base_of(path, data, chain)
+    if base is not None:
+        apply_file(config, base, (*chain, path.resolve()))
+    for key, value in without_removed(data, path.name).items():
+        if key == "matcher":
+            if value is not None and not isinstance(value, dict):
+                raise ConfigError(f"{path}: the matcher section must be a mapping (name: ..., keys), got {value!r}")
+            config["matcher"] = dict(value or {})
+        elif isinstance(value, dict) and isinstance(config.get(key), dict):
+            config[key] = merge_strict(config[key], value, f"{path.name}: {key}") if key in DEFAULTS else value
+        else:
+            config[key] = value
+
+
 def load(path: Path | None = None, overrides: list[str] = (), matcher: str | None = None) -> dict:
-    """Defaults ← YAML file ← ``--matcher`` (resets the matcher section) ← ``--set`` overrides, validated."""
-    config: dict = copy.deepcopy({k: v for k, v in DEFAULTS.items()})
+    """Defaults ← YAML file (after the files it extends) ← ``--matcher`` preset (replaces the matcher section)
+    ← ``--set`` overrides, validated."""
+    config: dict = copy.deepcopy(DEFAULTS)
     if path is not None:
-        path = Path(path)
-        if not path.exists():
-            raise ConfigError(f"config file not found: {path}")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as err:
-            raise ConfigError(f"{path}: invalid YAML: {err}") from err
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: a config file must be a mapping of sections")
-        for key, value in data.items():
-            if key == "matcher":
-                config["matcher"] = dict(value or {})
-            elif isinstance(value, dict) and isinstance(config.get(key), dict):
-                config[key] = merge_strict(config[key], value, f"{path.name}: {key}") if key in DEFAULTS else value
-            else:
-                config[key] = value
+        apply_file(config, Path(path))
     if matcher is not None:
-        config["matcher"] = {"name": matcher}
+        config["matcher"] = matcher_conf(matcher)
     for assignment in overrides:
         apply_override(config, assignment)
     return validate(config)

@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dataset to localize (default: the config's 'dataset', else 'synthetic', the embedded scene)")
     p.add_argument("--data-dir", type=Path, help="dataset folder (default: datasets/<name>)")
     p.add_argument("--config", type=Path, help="YAML config (e.g. configs/aachen/sift_lecot.yaml)")
-    p.add_argument("--matcher", help="matcher name (resets the config's matcher section); see matchers.available()")
+    p.add_argument("--matcher", metavar="PRESET", help=config_mod.MATCHER_HELP)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set matcher.ratio_threshold=0.8 (repeatable)")
     p.add_argument("--outputs", type=Path, help="output folder (default: outputs/<dataset>/<matcher>)")
@@ -90,7 +90,7 @@ def db_pairs(split: Split, conf: dict, out: Path, features: Path) -> Path:
         return pairs.exhaustive(out / "pairs-db.txt", split.db_names)
     if method == "vlad":
         return retrieval.main(features, split.db_names, split.db_names, out / f"pairs-db-vlad{c['num_matched']}.txt",
-                              conf["retrieval"], c["num_matched"], out, image_dir=split.image_dir)
+                              conf["retrieval"], c["num_matched"], out)
     if method == "covisibility":
         return pairs.from_covisibility(out / f"pairs-db-covis{c['num_matched']}.txt", split.reference_model,
                                        c["num_matched"])
@@ -108,7 +108,7 @@ def loc_pairs(split: Split, conf: dict, out: Path, features: Path) -> Path:
                                known=set(split.db_names) | set(qnames))
     if c["method"] == "vlad":
         return retrieval.main(features, split.db_names, qnames, out / f"pairs-loc-vlad{c['num_matched']}.txt",
-                              conf["retrieval"], c["num_matched"], out, image_dir=split.image_dir)
+                              conf["retrieval"], c["num_matched"], out)
     return pairs.exhaustive(out / "pairs-loc.txt", qnames, split.db_names)
 
 

@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="known intrinsics: cameras.txt, K.txt or MODEL:p1,p2,... (default: EXIF or a guess)")
     p.add_argument("--refine-intrinsics", action="store_true", help="let bundle adjustment refine --camera")
     p.add_argument("--config", type=Path, help="YAML config (its extract, matcher and match sections are used)")
-    p.add_argument("--matcher", help="matcher name (default: the config's, nearest_neighbor with ratio 0.8, mutual)")
+    p.add_argument("--matcher", metavar="PRESET", help=config_mod.MATCHER_HELP + "; default: the config's")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--pairs", choices=["exhaustive", "sequential"], default="exhaustive",
                    help="exhaustive (default) or sequential: each image with its --overlap successors by name")

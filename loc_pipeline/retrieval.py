@@ -4,15 +4,7 @@ A vocabulary of ``vocabulary_size`` words is learned by k-means (k-means++ seedi
 sample of the database descriptors (``descriptors_per_image`` from each of at most ``vocabulary_images`` database
 images, evenly spread, so its memory does not grow with the map). Each image's VLAD sums the residuals of its descriptors to their nearest
 word, then power normalization (signed square root), intra-normalization (L2 per word) and a global L2 norm.
-Optional PCA whitening is fitted on the database. Queries get the ``num_matched`` most similar database
-images by cosine similarity, written as an hloc pairs file.
-
-``dense: true`` adds DenseVLAD's own descriptor: RootSIFT computed on a regular grid at several patch sizes of
-each image resized to ``dense_max_side``, with its own vocabulary (learned on at most ``vocabulary_images``
-database images), PCA-whitened on the database to ``dense_pca_dim`` dimensions and concatenated with the
-keypoint VLAD, so the similarity is the sum of both cosines. A grid does not depend on the detector, which
-finds other keypoints at night; on the embedded scene it did not localize more night queries (docs/results.md),
-so it is off by default.
+Queries get the ``num_matched`` most similar database images by cosine similarity, written as an hloc pairs file.
 
 ``rerank_candidates: N`` re-ranks each query's top N by the number of mutual nearest-neighbour matches that
 pass the ratio test (``rerank_ratio``) between the ``rerank_keypoints`` highest-scoring keypoints of both
@@ -20,61 +12,40 @@ images (ties by VLAD similarity), then keeps the top ``num_matched``: a cheap lo
 hundred thousand descriptor products per candidate, against the full matching of the pairs that remain.
 
 Files: ``vlad-vocab-<hash>.h5`` (``centres`` (K, D)) and ``vlad-<hash>.h5`` (hloc's global-descriptor layout:
-one group per image with ``global_descriptor``), and ``vlad-dense-*`` likewise, all tagged with their config;
-the descriptors resume.
+one group per image with ``global_descriptor``), both tagged with their config; the descriptors resume.
 """
 from __future__ import annotations
 
-import json
 import logging
 from collections import OrderedDict
 from pathlib import Path
 from typing import Callable, Sequence
 
-import cv2
 import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from matchers.base import merge_strict
 from matchers.nearest_neighbor import descriptor_similarity, find_nn, mutual_check
 
-from .formats.images import read_gray
 from .formats.h5store import H5Writer
 from .formats.io import config_hash, open_h5, read_features, write_pairs
 
 logger = logging.getLogger("loc_pipeline")
 
-DEFAULT_CONF = {"vocabulary_size": 64, "descriptors_per_image": 1000, "kmeans_iterations": 25,
-                "pca_whitening": False, "pca_dim": 256, "seed": 0,
-                "dense": False, "dense_max_side": 640, "dense_step": 8, "dense_sizes": [8, 12, 16],
-                "dense_pca_dim": 64, "vocabulary_images": 300,
-                "rerank_candidates": 30, "rerank_keypoints": 1024, "rerank_ratio": 0.8}
+DEFAULT_CONF = {"vocabulary_size": 64, "descriptors_per_image": 1000, "kmeans_iterations": 25, "seed": 0,
+                "vocabulary_images": 300, "rerank_candidates": 30, "rerank_keypoints": 1024, "rerank_ratio": 0.8}
 
-
-class RetrievalError(ValueError):
-    """Retrieval that cannot run as configured (e.g. dense descriptors without the image folder)."""
+DESCRIPTORS_TAG_KEYS = ("vocabulary_size", "descriptors_per_image", "kmeans_iterations", "seed")
+DESCRIPTORS_TAG_FIXED = {"pca_whitening": False, "pca_dim": 256}
+"""The hash in ``vlad-<hash>.h5`` covers the vocabulary keys and these fixed values, the defaults of two keys
+configs held until PCA whitening was removed, so that outputs folders made with them keep their descriptors."""
 
 
 def _descriptors(features: Path, name: str) -> torch.Tensor:
     """RootSIFT descriptors of one image as (N, D) float32."""
     return torch.from_numpy(read_features(features, name, ["descriptors"])["descriptors"].T.astype(np.float32))
-
-
-def dense_rootsift(path: Path, max_side: int, step: int, sizes: Sequence[int]) -> torch.Tensor:
-    """RootSIFT (N, 128) on a grid of ``step`` pixels at each patch size, on the image resized to ``max_side``."""
-    image = read_gray(path)
-    scale = max_side / max(image.shape)
-    if scale < 1:
-        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    h, w = image.shape
-    grid = [cv2.KeyPoint(float(x), float(y), float(size)) for size in sizes
-            for y in range(size, h - size, step) for x in range(size, w - size, step)]
-    _, desc = cv2.SIFT_create().compute(image, grid)
-    if desc is None:
-        return torch.zeros(0, 128)
-    desc = desc / np.maximum(desc.sum(1, keepdims=True), 1e-12)
-    return torch.from_numpy(np.sqrt(desc).astype(np.float32))
 
 
 def nearest_word(x: torch.Tensor, centres: torch.Tensor, block: int = 65536) -> torch.Tensor:
@@ -176,31 +147,13 @@ def read_global(path: Path, names: Sequence[str]) -> np.ndarray:
         return np.stack([f[name]["global_descriptor"][()] for name in names])
 
 
-def pca_whiten(db: np.ndarray, *others: np.ndarray, dim: int) -> list[np.ndarray]:
-    """PCA whitening fitted on the database rows, applied to every array, rows re-normalized to unit length."""
-    mean = db.mean(0)
-    _, s, vt = np.linalg.svd(db - mean, full_matrices=False)
-    keep = min(dim, int((s > 1e-6 * s[0]).sum()))
-    proj = vt[:keep].T / s[:keep]
-    out = []
-    for x in (db, *others):
-        y = (x - mean) @ proj
-        out.append(y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12))
-    return out
-
-
 def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], output: Path, conf: dict,
-         num_matched: int, cache_dir: Path, overwrite: bool = False, image_dir: Path | None = None) -> Path:
-    """Write the ``num_matched`` most similar database images of each query (itself excluded) to ``output``.
-
-    ``image_dir`` (the images the features were extracted from) is needed for the dense descriptors.
-    """
-    conf = {**DEFAULT_CONF, **conf}
+         num_matched: int, cache_dir: Path, overwrite: bool = False) -> Path:
+    """Write the ``num_matched`` most similar database images of each query (itself excluded) to ``output``."""
+    conf = merge_strict(DEFAULT_CONF, conf, "retrieval")
     db_names, query_names = list(db_names), list(query_names)
     names = list(dict.fromkeys(db_names + query_names))
-    sparse_conf = {k: conf[k] for k in DEFAULT_CONF
-                   if not k.startswith(("dense", "rerank")) and k != "vocabulary_images"}
-    tag = config_hash(sparse_conf)[:8]
+    tag = config_hash({**{k: conf[k] for k in DESCRIPTORS_TAG_KEYS}, **DESCRIPTORS_TAG_FIXED})[:8]
 
     def sparse(name):
         return _descriptors(features, name)
@@ -209,14 +162,6 @@ def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], ou
                          overwrite)
     descs = global_descriptors(sparse, names, centres, cache_dir / f"vlad-{tag}.h5", overwrite, str(features))
     db, q = read_global(descs, db_names), read_global(descs, query_names)
-    if conf["pca_whitening"]:
-        db, q = pca_whiten(db, q, dim=conf["pca_dim"])
-    if conf["dense"]:
-        if image_dir is None:
-            raise RetrievalError("config key 'retrieval.dense' is true but no image folder was given "
-                                 "(set retrieval.dense=false to use the keypoint descriptors only)")
-        dense_db, dense_q = dense_vlad(Path(image_dir), db_names, query_names, conf, cache_dir, overwrite)
-        db, q = np.hstack([db, dense_db]), np.hstack([q, dense_q])
     sim = q @ db.T
     index = {n: i for i, n in enumerate(db_names)}
     for i, name in enumerate(query_names):
@@ -275,24 +220,6 @@ def rerank(features: Path, query_names: Sequence[str], db_names: Sequence[str], 
         counts = {j: count_matches(query, descriptors(db_names[j]), ratio) for j in pool}
         out[i] = sorted(pool, key=lambda j: (-counts[j], -sim[i, j]))[:k]
     return out
-
-
-def dense_vlad(image_dir: Path, db_names: list[str], query_names: list[str], conf: dict, cache_dir: Path,
-               overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """PCA-whitened VLAD of dense RootSIFT for the database and the queries (unit rows)."""
-    keys = ("dense_max_side", "dense_step", "dense_sizes")
-    source_tag = json.dumps({"images": str(image_dir), **{k: conf[k] for k in keys}}, sort_keys=True)
-    tag = config_hash({k: conf[k] for k in DEFAULT_CONF if k != "dense_pca_dim" and not k.startswith("rerank")})[:8]
-
-    def dense(name):
-        return dense_rootsift(image_dir / name, conf["dense_max_side"], conf["dense_step"], conf["dense_sizes"])
-
-    centres = vocabulary(dense, vocabulary_sample(db_names, conf), conf, cache_dir / f"vlad-dense-vocab-{tag}.h5",
-                         overwrite, source_tag)
-    descs = global_descriptors(dense, list(dict.fromkeys(db_names + query_names)), centres,
-                               cache_dir / f"vlad-dense-{tag}.h5", overwrite, source_tag)
-    db, q = pca_whiten(read_global(descs, db_names), read_global(descs, query_names), dim=conf["dense_pca_dim"])
-    return db, q
 
 
 def recall_at_k(pairs: Sequence[tuple[str, str]], relevant: dict[str, set[str]]) -> float:

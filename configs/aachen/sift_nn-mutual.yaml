@@ -1,26 +1,7 @@
-# Aachen Day-Night v1.0: SIFT + mutual nearest neighbour, no ratio test (hloc's NN-mutual).
+# Aachen Day-Night v1.0: SIFT + mutual nearest neighbour, no ratio test (hloc's NN-mutual, --matcher NN-mutual).
 # python -m loc_pipeline.localize --config configs/aachen/sift_nn-mutual.yaml --pairs-loc datasets/aachen/pairs-query-netvlad50.txt
-dataset: aachen
-extract:
-  max_keypoints: 4096
-  resize_max: 1600
-  rootsift: true
-  descriptor_dtype: float16   # 5 GB instead of 10 GB for 5,250 images; keypoints stay float32
-pairs:
-  db:
-    method: covisibility      # top-20 covisible database images in the reference model
-    num_matched: 20
-  loc:
-    method: auto              # the retrieval file given with --pairs-loc (hloc's NetVLAD top-50)
-    num_matched: 50
+extends: base.yaml
 matcher:
   name: nearest_neighbor
   ratio_threshold: null
   do_mutual_check: true
-triangulation:
-  max_epipolar_error: 4.0
-localization:
-  ransac_max_error: 12.0
-  covisibility_clustering: false
-evaluation:
-  thresholds: aachen          # (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°); 'paper' for (1 m, 10°)
