@@ -110,3 +110,12 @@ def test_query_missing_from_pairs(scene, tmp_path, capsys):
     pairs.write_text("query/day/day_0000.jpg db/db_0000.jpg\n")
     code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "c"), "--pairs-loc", str(pairs), *FAST)
     assert code == 2 and "loc.txt" in err and "no pairs" in err
+
+
+def test_matcher_presets_on_the_command_line(tmp_path, capsys):
+    code, err = run_err(capsys, "--outputs", str(tmp_path), "--matcher", "lowe")
+    assert code == 2 and "unknown matcher preset 'lowe'" in err and "NN-mutual" in err and "lecot-paper" in err
+    text = " ".join(localize.build_parser().format_help().split())
+    assert "'nearest_neighbor' is NN-ratio" in text and "NN-mutual" in text and "cne-paper" in text
+    from loc_pipeline import reconstruct
+    assert "lecot-paper" in " ".join(reconstruct.build_parser().format_help().split())

@@ -55,8 +55,9 @@ def test_queries_retrieve_the_database_images_they_resemble(tmp_path):
     queries = [f"q/{p}.jpg" for p in range(3)]
     features = tmp_path / "features.h5"
     _features(features, db + queries, rng, [places[int(n.split("/")[1][0])] for n in db + queries])
-    conf = {"vocabulary_size": 8, "descriptors_per_image": 100, "dense": False}
+    conf = {"vocabulary_size": 8, "descriptors_per_image": 100}
     out = retrieval.main(features, db, queries, tmp_path / "pairs.txt", conf, 2, tmp_path)
+    assert (tmp_path / "vlad-60b14f75.h5").exists(), "the descriptors keep the file name outputs folders hold"
     pairs = read_pairs(out)
     assert len(pairs) == 6
     assert all(q.split("/")[1][0] == d.split("/")[1][0] for q, d in pairs), pairs
@@ -69,28 +70,13 @@ def test_queries_retrieve_the_database_images_they_resemble(tmp_path):
     assert all(a != b for a, b in db_pairs), "an image never retrieves itself"
 
 
-def test_dense_rootsift_is_a_grid_of_unit_descriptors(tmp_path):
-    import cv2
-    rng = np.random.default_rng(0)
-    image = (rng.uniform(0, 255, size=(480, 800))).astype(np.uint8)
-    cv2.imwrite(str(tmp_path / "a.png"), image)
-    desc = retrieval.dense_rootsift(tmp_path / "a.png", max_side=400, step=8, sizes=[8, 16])
-    per_size = [len(range(s, 240 - s, 8)) * len(range(s, 400 - s, 8)) for s in (8, 16)]
-    assert desc.shape == (sum(per_size), 128)
-    assert torch.allclose(desc.norm(dim=1), torch.ones(len(desc)), atol=1e-4)
-    assert (desc >= 0).all()
+def test_unknown_and_removed_keys_are_refused(tmp_path):
+    from matchers.base import ConfigError
+    with pytest.raises(ConfigError, match="retrieval.dense"):
+        retrieval.main(tmp_path / "f.h5", ["db/0.jpg"], ["q/0.jpg"], tmp_path / "p.txt", {"dense": True}, 1, tmp_path)
 
 
-def test_dense_needs_the_images(tmp_path):
-    rng = np.random.default_rng(0)
-    names = [f"db/{i}.jpg" for i in range(4)] + ["q/0.jpg"]
-    _features(tmp_path / "f.h5", names, rng, [np.zeros(128)] * len(names))
-    with pytest.raises(retrieval.RetrievalError, match="retrieval.dense"):
-        retrieval.main(tmp_path / "f.h5", names[:4], names[4:], tmp_path / "p.txt",
-                       {"vocabulary_size": 2, "dense": True}, 2, tmp_path)
-
-
-def test_keypoint_and_dense_vlad_retrieve_the_right_scene(strecha_dir, tmp_path):
+def test_keypoint_vlad_retrieves_the_right_scene(strecha_dir, tmp_path):
     """Real photos of two scenes: every query's top-2 database images come from its own scene."""
     from loc_pipeline import extract
     images = tmp_path / "images"
@@ -102,12 +88,10 @@ def test_keypoint_and_dense_vlad_retrieve_the_right_scene(strecha_dir, tmp_path)
     queries = [n for n in names if n.endswith("0005.jpg")]
     db = [n for n in names if n not in queries]
     extract.main({"max_keypoints": 512}, images, tmp_path / "f.h5", names)
-    for dense in (False, True):
-        conf = {"vocabulary_size": 8, "dense": dense, "dense_max_side": 320, "dense_pca_dim": 8}
-        pairs = read_pairs(retrieval.main(tmp_path / "f.h5", db, queries, tmp_path / f"p{dense}.txt", conf, 2,
-                                          tmp_path, image_dir=images))
-        assert len(pairs) == 4
-        assert all(q.split("/")[0] == d.split("/")[0] for q, d in pairs), (dense, pairs)
+    pairs = read_pairs(retrieval.main(tmp_path / "f.h5", db, queries, tmp_path / "p.txt", {"vocabulary_size": 8}, 2,
+                                      tmp_path))
+    assert len(pairs) == 4
+    assert all(q.split("/")[0] == d.split("/")[0] for q, d in pairs), pairs
 
 
 def test_count_matches_and_rerank_put_the_true_match_first(tmp_path):

@@ -194,7 +194,7 @@ def parse_args(argv):
     p.add_argument("--sizes", type=int, nargs="+", default=SIZES, help="database images of each town")
     p.add_argument("--modes", nargs="+", default=MODES, help="local, ray-1, ray-2, ... (ray-K: K workers)")
     p.add_argument("--keypoints", type=int, default=1024, help="keypoints per image of the scaling runs")
-    p.add_argument("--matcher", default="nearest_neighbor")
+    p.add_argument("--matcher", default="NN-mutual", help="the scaling runs' --matcher preset (default NN-mutual)")
     p.add_argument("--rate-keypoints", type=int, default=4096, help="keypoints of the rates the plan uses")
     p.add_argument("--rate-matchers", nargs="+", default=["nearest_neighbor", "lecot"])
     p.add_argument("--out", type=Path, default=Path("outputs") / "bench_scale",
