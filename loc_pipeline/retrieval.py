@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from matchers.nearest_neighbor import descriptor_similarity, find_nn, mutual_check
+from matchers.candidates import candidate_mask, nearest_neighbors
 
 from .formats.images import read_gray
 from .formats.h5store import H5Writer
@@ -249,10 +249,7 @@ def count_matches(desc0: torch.Tensor, desc1: torch.Tensor, ratio: float) -> int
     """Mutual nearest neighbours passing the ratio test between two (D, n) descriptor sets (hloc's rules)."""
     if desc0.shape[1] < 2 or desc1.shape[1] < 2:
         return 0
-    sim = descriptor_similarity(desc0[None], desc1[None])
-    m0, _ = find_nn(sim, ratio, None)
-    m1, _ = find_nn(sim.transpose(1, 2), ratio, None)
-    return int((mutual_check(m0, m1) > -1).sum())
+    return int(candidate_mask(nearest_neighbors(desc0[None], desc1[None]), ratio, None, mutual_check=True).sum())
 
 
 def rerank(features: Path, query_names: Sequence[str], db_names: Sequence[str], sim: np.ndarray, candidates: int,

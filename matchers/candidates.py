@@ -11,8 +11,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
+
+from .protocol import RATIO_THRESHOLD
 
 
 @dataclass
@@ -52,7 +55,9 @@ class Candidates:
 
 
 def _ratio(sq_dist: Tensor) -> Tensor:
-    ratio = torch.sqrt(sq_dist[..., 0]) / torch.sqrt(sq_dist[..., 1]).clamp(min=1e-12)
+    # a similarity rounded above 1 gives a slightly negative squared distance: the distance is 0, not NaN
+    dist = torch.sqrt(sq_dist.clamp(min=0))
+    ratio = dist[..., 0] / dist[..., 1].clamp(min=1e-12)
     return torch.where(torch.isinf(sq_dist[..., 1]), torch.zeros_like(ratio), ratio)
 
 
@@ -110,15 +115,38 @@ def candidate_mask(candidates: Candidates, ratio_threshold: float | None = None,
     """Which candidates hloc's ``nearest_neighbor`` matcher keeps under these thresholds, (B, N0) bool.
 
     hloc runs its ratio and distance tests in each direction and keeps a match only if both directions agree,
-    so with the mutual check the neighbour's own ratio (``ratio1``) must pass too.
+    so with the mutual check the neighbour's own ratio (``ratio1``) must pass too. As in hloc, an image with a
+    single keypoint turns the ratio test off in both directions.
     """
     keep = torch.ones_like(candidates.mutual)
+    single = torch.isinf(candidates.sq_dist0[..., 1]) | torch.isinf(candidates.sq_dist1[..., 1])
     sides = (candidates.sq_dist0, candidates.sq_dist1) if mutual_check else (candidates.sq_dist0,)
     for sq in sides:
         if ratio_threshold:
-            keep &= sq[..., 0] <= (ratio_threshold ** 2) * sq[..., 1]
+            keep &= (sq[..., 0] <= (ratio_threshold ** 2) * sq[..., 1]) | single
         if distance_threshold:
             keep &= sq[..., 0] <= distance_threshold ** 2
     if mutual_check:
         keep &= candidates.mutual
+    return keep
+
+
+def stored_candidate_mask(ratio0: np.ndarray, mutual: np.ndarray, ratio1: np.ndarray | None = None,
+                          ratio_threshold: float | None = RATIO_THRESHOLD, mutual_check: bool = True) -> np.ndarray:
+    """:func:`candidate_mask` without a distance threshold, on side information stored per candidate (a dump's
+    ``ratios``, ``ratios1``, ``mutuals``): ``ratio0 <= ratio_threshold`` and, with the mutual check, the mutual
+    flag and ``ratio1 <= ratio_threshold``; a stored ratio of 0 (no second neighbour) always passes.
+
+    Stored ratios are float32 quotients of distances where :func:`candidate_mask` compares squared distances,
+    so the two agree on every candidate except one whose ratio lies within float rounding of the threshold.
+    """
+    keep = np.ones(np.shape(ratio0), bool)
+    sides = (ratio0, ratio1) if mutual_check else (ratio0,)
+    if mutual_check and ratio_threshold and ratio1 is None:
+        raise ValueError("the ratio test with the mutual check needs the neighbours' own ratios (ratio1)")
+    if ratio_threshold:
+        for ratio in sides:
+            keep &= np.asarray(ratio).reshape(keep.shape) <= ratio_threshold
+    if mutual_check:
+        keep &= np.asarray(mutual).reshape(keep.shape) > 0.5
     return keep

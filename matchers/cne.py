@@ -24,3 +24,6 @@ class CNe(PrunerMatcher):
     def decide(self, out):
         logits = out["logits"][-1].float()
         return logits > self.conf["inlier_threshold"], torch.sigmoid(logits)
+
+    def score(self, out):
+        return out["logits"][-1].float()

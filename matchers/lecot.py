@@ -5,6 +5,7 @@ import torch
 
 from .base import ConfigError
 from .nets import LeCoTNet
+from .protocol import GT_INLIER_THRESHOLD
 from .pruner import PRUNER_CONF, PrunerMatcher
 
 
@@ -15,7 +16,7 @@ class LeCoT(PrunerMatcher):
     """LeCoT's inlier decision, ``decision``:
 
     - ``residual`` (the paper's rule): symmetric epipolar distance to the estimated E below
-      ``inlier_threshold`` (official 1e-4). A wrong E discards every candidate of the pair.
+      ``inlier_threshold`` (official 1e-4, ``GT_INLIER_THRESHOLD``). A wrong E discards every candidate of the pair.
     - ``logit``: the first block's refined logit over all N candidates above 0, independent of E.
     - ``residual_or_logit`` (default): either, so a pair with a wrong E keeps what the network trusts. Chosen on
       the NN-ratio candidates on held-out KITTI-2 (``docs/results.md``, sixth session).
@@ -23,7 +24,7 @@ class LeCoT(PrunerMatcher):
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
     """
 
-    default_conf = {**PRUNER_CONF, "inlier_threshold": 1e-4, "decision": "residual_or_logit"}
+    default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit"}
     weights_name = "lecot"
 
     def _init(self, conf):
@@ -48,3 +49,7 @@ class LeCoT(PrunerMatcher):
         if self.conf["decision"] == "logit":
             return by_logit, logit_score
         return by_residual | by_logit, torch.maximum(residual_score, logit_score)
+
+    def score(self, out):
+        """Minus the epipolar residual to ê: LeCoT's test ranks by the smallest residuals."""
+        return -out["residuals"].float()

@@ -22,8 +22,13 @@ class OANet(PrunerMatcher):
     def net_inputs(self, xs, ratio, mutual):
         if not self.conf["side_info"]:
             return {"xs": xs}
+        if ratio is None or mutual is None:
+            raise ValueError("oanet.side_info: true needs each correspondence's ratio and mutual flag")
         return {"xs": xs, "sides": torch.stack([ratio, mutual.float()], dim=-1)}
 
     def decide(self, out):
         logits = out["logits"][-1].float()
         return logits > self.conf["inlier_threshold"], torch.sigmoid(logits)
+
+    def score(self, out):
+        return out["logits"][-1].float()

@@ -5,18 +5,20 @@ pixel convention, as pycolmap's ``calibration_matrix()``), else with pseudo-intr
 network → inlier decision → optional RANSAC post-step. ``matches0`` are the kept candidates;
 ``matching_scores0`` a confidence in [0, 1].
 
-The candidates are, by default, the 1-NN matches that pass Lowe's ratio test (0.8) and the mutual check: the
-network prunes what NN-ratio would keep. That is the localization protocol, measured best for it
-(``docs/results.md``). The papers' protocol feeds every 1-NN match (``ratio_threshold: null``,
-``do_mutual_check: false``, ``small_input: none``; ``configs/aachen/sift_lecot_paper.yaml``). With fewer
-candidates than the network accepts (``net.min_points``), ``small_input`` decides: ``"nn"`` returns them
-unpruned, ``"none"`` returns no matches. ``weights: bundled`` loads the file selected for the kind of
-candidates the conf gives (``BUNDLED``).
+The candidates are hloc's ``nearest_neighbor`` rule under the conf's ``ratio_threshold`` and
+``do_mutual_check`` (:func:`matchers.candidates.candidate_mask`): by default the 1-NN matches that pass Lowe's
+ratio test (0.8) in both directions and the mutual check, so the network prunes exactly what NN-ratio keeps.
+That is the localization protocol, measured best for it (``docs/results.md``). The papers' protocol feeds every
+1-NN match (``ratio_threshold: null``, ``do_mutual_check: false``, ``small_input: none``;
+``configs/aachen/sift_lecot_paper.yaml``). With fewer candidates than the network accepts (``net.min_points``),
+``small_input`` decides: ``"nn"`` returns them unpruned, ``"none"`` returns no matches. ``weights: bundled``
+loads the file selected for the kind of candidates the conf gives (``BUNDLED``).
 """
 from __future__ import annotations
 
 import functools
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -24,18 +26,19 @@ import numpy as np
 import torch
 
 from .base import BaseModel, ConfigError
-from .nearest_neighbor import descriptor_similarity
+from .candidates import Candidates, candidate_mask, nearest_neighbors
 from .nets.geometry import normalize_keypoints, pseudo_intrinsics
+from .protocol import RANSAC_THRESHOLD, RATIO_THRESHOLD
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 PRUNER_CONF = {
     "weights": "bundled",
-    "ratio_threshold": 0.8,
+    "ratio_threshold": RATIO_THRESHOLD,
     "do_mutual_check": True,
     "small_input": "nn",
     "ransac": None,
-    "ransac_threshold": 1e-3,
+    "ransac_threshold": RANSAC_THRESHOLD,
     "amp": False,
 }
 
@@ -94,44 +97,6 @@ class MissingWeightsError(FileNotFoundError):
     """A pruner asked to run without weights; it never runs silently on random ones."""
 
 
-def candidates(desc0: torch.Tensor, desc1: torch.Tensor, block: int = 1024):
-    """1-NN of every keypoint of image 0 in image 1, with Lowe's ratio d1/d2 and the mutual-NN flag.
-
-    The similarity is computed ``block`` rows at a time, so memory grows linearly with N0 (a full
-    N0 × N1 matrix is 256 MiB at 8192 keypoints). Returns ``nn`` (B, N0) indices into image 1,
-    ``ratio`` (B, N0), ``mutual`` (B, N0) bool.
-    """
-    b, n0, n1 = desc0.shape[0], desc0.shape[-1], desc1.shape[-1]
-    k = 2 if n1 > 1 else 1
-    nn = desc0.new_empty((b, n0), dtype=torch.long)
-    ratio = desc0.new_zeros((b, n0), dtype=torch.float32)
-    col_best = torch.full((b, n1), -float("inf"), device=desc0.device)
-    col_arg = torch.zeros((b, n1), dtype=torch.long, device=desc0.device)
-    for start in range(0, n0, block):
-        sim = descriptor_similarity(desc0[..., start:start + block], desc1)
-        top, idx = sim.topk(k, dim=-1)
-        nn[:, start:start + block] = idx[..., 0]
-        if k == 2:
-            dist = torch.sqrt(torch.clamp(2 * (1 - top), min=0))
-            ratio[:, start:start + block] = dist[..., 0] / dist[..., 1].clamp(min=1e-12)
-        best, arg = sim.max(dim=1)
-        better = best > col_best
-        col_best = torch.where(better, best, col_best)
-        col_arg = torch.where(better, arg + start, col_arg)
-    mutual = torch.gather(col_arg, 1, nn) == torch.arange(n0, device=nn.device)[None]
-    return nn, ratio, mutual
-
-
-def given_candidates(ratio: torch.Tensor, mutual: torch.Tensor, conf: dict) -> torch.Tensor:
-    """Which 1-NN candidates a pruner is given under ``conf``: its ratio pre-filter and mutual check."""
-    keep = torch.ones_like(mutual)
-    if conf["ratio_threshold"]:
-        keep &= ratio <= conf["ratio_threshold"]
-    if conf["do_mutual_check"]:
-        keep &= mutual
-    return keep
-
-
 def normalized_coordinates(data: dict, i: str):
     """Calibrated keypoints of image ``i`` ('0' or '1') and which normalization was used."""
     kpts = data[f"keypoints{i}"].float()
@@ -161,8 +126,25 @@ def ransac_filter(x0: np.ndarray, x1: np.ndarray, method: str, threshold: float)
     return keep if ret is None else np.asarray(ret["inlier_mask"], bool)
 
 
+@dataclass
+class Pruned:
+    """A pruner's decision on B sets of N correspondences (:meth:`PrunerMatcher.prune`); every field is (B, N)."""
+
+    inliers: torch.Tensor
+    """bool: kept, after the optional RANSAC post-step."""
+    confidence: torch.Tensor
+    """float32 in [0, 1]: the decision's confidence in each correspondence (0.5 at its threshold)."""
+    score: torch.Tensor
+    """float32: the network's own inlier score, larger = more likely an inlier (OANet's protocol ranks the
+    correspondences by it to recover the pose from ê without RANSAC)."""
+    outputs: dict
+    """The network's outputs (``essential`` ê (B, 3, 3), ``logits``, LeCoT's ``residuals`` and ``indices``)."""
+
+
 class PrunerMatcher(BaseModel):
-    """Common forward of the pruning matchers; subclasses define ``net_class``, ``load_net``, ``decide``."""
+    """Common forward of the pruning matchers; subclasses define ``build_net``, ``load_net``, ``decide``, ``score``.
+
+    :meth:`prune` is the one decision: ``_forward``, the evaluator, viz and the benchmarks all call it."""
 
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1", "image_size0", "image_size1"]
     weights_name = ""
@@ -185,6 +167,15 @@ class PrunerMatcher(BaseModel):
         self.net = self.load_net(path, conf).eval()
         self.weights_path = str(path)
 
+    @classmethod
+    def around(cls, net: torch.nn.Module, conf: dict | None = None) -> "PrunerMatcher":
+        """This matcher deciding with ``net`` (e.g. one being trained) instead of loading weights; the global RNG
+        is left as it was."""
+        with torch.random.fork_rng(devices=[]):
+            model = cls({**(conf or {}), "weights": "random"})
+        model.net = net
+        return model
+
     def build_net(self, conf):
         raise NotImplementedError
 
@@ -198,6 +189,40 @@ class PrunerMatcher(BaseModel):
         """(inlier mask (B, N), confidence in [0, 1] (B, N)) from the network outputs."""
         raise NotImplementedError
 
+    def score(self, out: dict) -> torch.Tensor:
+        """The network's own inlier score (B, N), larger = more likely an inlier (:attr:`Pruned.score`)."""
+        raise NotImplementedError
+
+    def given(self, candidates: Candidates) -> torch.Tensor:
+        """Which candidates (B, N0) this pruner is given: hloc's rule under its ratio threshold and mutual check."""
+        return candidate_mask(candidates, self.conf["ratio_threshold"], None, self.conf["do_mutual_check"])
+
+    @torch.no_grad()
+    def prune(self, xs: torch.Tensor, ratio: torch.Tensor | None = None,
+              mutual: torch.Tensor | None = None) -> Pruned:
+        """The decision on correspondences ``xs`` (B, 1, N, 4) in calibrated coordinates, with their candidates'
+        ratio and mutual flag (B, N) as side information: network, :meth:`decide`, optional RANSAC post-step.
+
+        N must be at least ``self.net.min_points``.
+        """
+        with torch.autocast(xs.device.type, dtype=torch.bfloat16, enabled=self.conf["amp"]):
+            out = self.net(**self.net_inputs(xs.float(), ratio, mutual))
+        inliers, confidence = self.decide(out)
+        if self.conf["ransac"]:
+            inliers = torch.stack([self._ransac(xs[g, 0], inlier) for g, inlier in enumerate(inliers)])
+        return Pruned(inliers, confidence.float(), self.score(out).float(), out)
+
+    def _ransac(self, xs: torch.Tensor, inlier: torch.Tensor) -> torch.Tensor:
+        """The inliers of an essential-matrix RANSAC among ``inlier`` (fewer than 5 are kept as they are)."""
+        if inlier.sum() < 5:
+            return inlier
+        sel = torch.nonzero(inlier).squeeze(1)
+        pts = xs[sel].double().cpu().numpy()
+        ok = ransac_filter(pts[:, :2], pts[:, 2:], self.conf["ransac"], self.conf["ransac_threshold"])
+        kept = torch.zeros_like(inlier)
+        kept[sel[torch.from_numpy(ok).to(sel.device)]] = True
+        return kept
+
     def _forward(self, data):
         d0, d1 = data["descriptors0"], data["descriptors1"]
         b, n0, n1 = d0.shape[0], d0.shape[-1], d1.shape[-1]
@@ -207,38 +232,26 @@ class PrunerMatcher(BaseModel):
         result = {"matches0": matches0, "matching_scores0": scores0}
         if n0 == 0 or n1 == 0:
             return result
-        nn, ratio, mutual = candidates(d0, d1)
-        keep = given_candidates(ratio, mutual, self.conf)
+        cands = nearest_neighbors(d0, d1)
+        keep, nn, ratio, mutual = self.given(cands), cands.matches0, cands.ratio0, cands.mutual
         x0, norm = normalized_coordinates(data, "0")
         x1, _ = normalized_coordinates(data, "1")
         result["normalization"] = norm
-        samples = []
+        groups: dict[int, list] = {}
         for k in range(b):
             idx = torch.nonzero(keep[k]).squeeze(1)
             j = nn[k, idx]
             if len(idx) >= self.net.min_points:
-                samples.append((k, idx, j))
+                groups.setdefault(len(idx), []).append((k, idx, j))
             elif len(idx) and self.conf["small_input"] == "nn":
                 matches0[k, idx] = j
                 scores0[k, idx] = 0.5
-        groups: dict[int, list] = {}
-        for sample in samples:
-            groups.setdefault(len(sample[1]), []).append(sample)
         for group in groups.values():
             xs = torch.stack([torch.cat([x0[k, idx], x1[k, j]], dim=-1) for k, idx, j in group])[:, None]
-            side_ratio = torch.stack([ratio[k, idx] for k, idx, _ in group])
-            side_mutual = torch.stack([mutual[k, idx] for k, idx, _ in group])
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.conf["amp"]):
-                out = self.net(**self.net_inputs(xs.float(), side_ratio, side_mutual))
-            inliers, confidences = self.decide(out)
+            pruned = self.prune(xs.float(), torch.stack([ratio[k, idx] for k, idx, _ in group]),
+                                torch.stack([mutual[k, idx] for k, idx, _ in group]))
             for g, (k, idx, j) in enumerate(group):
-                inlier, confidence = inliers[g], confidences[g].float()
-                if self.conf["ransac"] and inlier.sum() >= 5:
-                    sel = torch.nonzero(inlier).squeeze(1)
-                    pts = xs[g, 0, sel].double().cpu().numpy()
-                    ok = ransac_filter(pts[:, :2], pts[:, 2:], self.conf["ransac"], self.conf["ransac_threshold"])
-                    inlier = torch.zeros_like(inlier)
-                    inlier[sel[torch.from_numpy(ok).to(sel.device)]] = True
+                inlier, confidence = pruned.inliers[g], pruned.confidence[g]
                 matches0[k, idx[inlier]] = j[inlier]
                 scores0[k, idx] = torch.where(inlier, confidence, torch.zeros_like(confidence))
         return result

@@ -1,9 +1,12 @@
-"""The one candidate function: hloc's nearest-neighbour semantics, side information, blocking."""
+"""The one candidate function: hloc's nearest-neighbour semantics, side information, blocking, and every user of
+the candidates (NN matcher, pruners, the dumps' stored rule, viz) keeping the same set."""
 import numpy as np
 import pytest
 import torch
 
-from matchers.candidates import candidate_mask, nearest_neighbors
+import matchers
+from matchers.candidates import candidate_mask, nearest_neighbors, stored_candidate_mask
+from matchers.training import data as tdata
 
 
 def unit(*columns):
@@ -83,3 +86,104 @@ def test_distance_threshold_acts_on_the_l2_distance():
     assert bool(candidate_mask(c, None, d + 1e-4, mutual_check=False)[0, 0])
     assert not bool(candidate_mask(c, None, d - 1e-4, mutual_check=False)[0, 0])
     assert np.isclose(d, np.linalg.norm(desc0[0, :, 0].numpy() - desc1[0, :, 0].numpy()), atol=1e-6)
+
+
+def test_identical_descriptors_have_ratio_zero_not_nan():
+    d = torch.nn.functional.normalize(torch.randn(1, 128, 30, generator=torch.Generator().manual_seed(2)), dim=1)
+    c = nearest_neighbors(d, d)
+    assert torch.isfinite(c.ratio0).all() and torch.isfinite(c.ratio1).all()
+    assert (c.ratio0 < 1e-3).all() and candidate_mask(c, 0.8).all()
+
+
+@pytest.mark.parametrize("n0,n1", [(1, 6), (6, 1)])
+def test_a_single_keypoint_turns_the_ratio_test_off_both_ways(n0, n1):
+    """hloc drops the ratio test when an image has one keypoint, also for the neighbour looking back."""
+    g = torch.Generator().manual_seed(4)
+    d0 = torch.nn.functional.normalize(torch.randn(1, 16, n0, generator=g), dim=1)
+    d1 = torch.nn.functional.normalize(torch.randn(1, 16, n1, generator=g), dim=1)
+    c = nearest_neighbors(d0, d1)
+    assert torch.equal(candidate_mask(c, 0.01, None, True), candidate_mask(c, None, None, True))
+    assert int(candidate_mask(c, 0.01, None, True).sum()) == 1
+
+
+def reverse_ratio_pairs():
+    """``reverse_ratio_case`` plus a clean match d -> e: hloc keeps d -> e only; a one-way ratio test with the
+    mutual check would also keep a -> b."""
+    desc0, desc1 = reverse_ratio_case()
+    desc0 = torch.cat([desc0, unit({6: 1.0})], -1)
+    desc1 = torch.cat([desc1, unit({6: 1.0, 7: 0.1})], -1)
+    return desc0, desc1
+
+
+CONFS = [(0.8, True), (0.8, False), (None, True), (None, False)]
+
+
+def candidate_pair_data(desc0, desc1):
+    g = torch.Generator().manual_seed(0)
+    return {"descriptors0": desc0, "descriptors1": desc1,
+            "keypoints0": torch.rand(1, desc0.shape[-1], 2, generator=g) * 400,
+            "keypoints1": torch.rand(1, desc1.shape[-1], 2, generator=g) * 400,
+            "image_size0": torch.tensor([[640.0, 480.0]]), "image_size1": torch.tensor([[640.0, 480.0]])}
+
+
+@pytest.mark.parametrize("ratio,mutual", CONFS)
+def test_every_user_keeps_the_same_candidates_on_the_reverse_ratio_case(ratio, mutual):
+    desc0, desc1 = reverse_ratio_pairs()
+    c = nearest_neighbors(desc0, desc1)
+    keep = candidate_mask(c, ratio, None, mutual)[0]
+    assert bool(keep[3]) and bool(keep[0]) == (ratio is None or not mutual)
+    expected = torch.where(keep, c.matches0[0], -1)
+    data = candidate_pair_data(desc0, desc1)
+    nn = matchers.get("nearest_neighbor")({"ratio_threshold": ratio, "do_mutual_check": mutual})(data)
+    assert torch.equal(nn["matches0"][0], expected)
+    for name in ("lecot", "oanet", "cne"):
+        pruner = matchers.get(name)({"weights": "random", "ratio_threshold": ratio, "do_mutual_check": mutual,
+                                     "small_input": "nn"}).eval()
+        assert desc0.shape[-1] < pruner.net.min_points, "the pruner must pass its given set on unpruned"
+        assert torch.equal(pruner(data)["matches0"][0], expected), name
+        assert torch.equal(pruner.given(c)[0], keep), name
+    stored = stored_candidate_mask(c.ratio0.numpy(), c.mutual.float().numpy(), c.ratio1.numpy(), ratio, mutual)
+    np.testing.assert_array_equal(stored[0], keep.numpy())
+
+
+@pytest.mark.parametrize("kind,ratio,mutual", [("ratio-mutual", 0.8, True), ("nn", None, False)])
+def test_the_dump_rule_keeps_what_the_matcher_is_given(kind, ratio, mutual):
+    desc0, desc1 = reverse_ratio_pairs()
+    c = nearest_neighbors(desc0, desc1)
+    n = desc0.shape[-1]
+    pair = {"xs": np.zeros((1, n, 4), np.float32), "ratios": c.ratio0[0].numpy(), "ratios1": c.ratio1[0].numpy(),
+            "mutuals": c.mutual[0].float().numpy()}
+    np.testing.assert_array_equal(tdata.candidate_mask(pair, kind), candidate_mask(c, ratio, None, mutual)[0].numpy())
+
+
+def test_a_dump_without_reverse_ratios_is_refused_by_name(tmp_path):
+    import h5py
+    path = tmp_path / "old_dump.h5"
+    with h5py.File(path, "w") as f:
+        for key in ("xs", "ratios", "mutuals"):
+            f.create_group(key).create_dataset("0", data=np.zeros((4,), np.float32))
+    with pytest.raises(ValueError, match="old_dump.h5 has no 'ratios1'.*re-dump"):
+        tdata.check_candidates(path, "ratio-mutual")
+    tdata.check_candidates(path, "nn")
+    with pytest.raises(ValueError, match="re-dump"):
+        tdata.candidate_mask({"xs": np.zeros((1, 4, 4)), "ratios": np.zeros(4), "mutuals": np.ones(4)}, "ratio-mutual")
+
+
+@pytest.mark.parametrize("ratio,mutual", CONFS)
+def test_viz_shows_the_candidates_the_pruner_is_given(ratio, mutual):
+    pytest.importorskip("matplotlib")
+    from loc_pipeline import viz
+    desc0, desc1 = reverse_ratio_pairs()
+    c = nearest_neighbors(desc0, desc1)
+    data = candidate_pair_data(desc0, desc1)
+    feats = tuple({"keypoints": data[f"keypoints{i}"], "descriptors": data[f"descriptors{i}"],
+                   "scores": torch.ones(1, data[f"descriptors{i}"].shape[-1]), "image_size": data[f"image_size{i}"]}
+                  for i in "01")
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    pair = viz.PairData(("a.jpg", "b.jpg"), (None, None), feats, (K, K), (None, None))
+    model = matchers.get("lecot")({"weights": "random", "ratio_threshold": ratio, "do_mutual_check": mutual}).eval()
+    keep = candidate_mask(c, ratio, None, mutual)[0].numpy()
+    np.testing.assert_array_equal(viz.given_mask(model, pair), keep)
+    stages = viz.lecot_stages(model, pair)
+    np.testing.assert_array_equal(stages["masks"][0], keep)
+    np.testing.assert_array_equal(stages["candidates"][:, 1], c.matches0[0].numpy())

@@ -3,14 +3,17 @@ import subprocess
 import sys
 import textwrap
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 import matchers
 from matchers.base import ConfigError
+from matchers.candidates import candidate_mask, nearest_neighbors
 from matchers.pruner import PAPER_PROTOCOL, MissingWeightsError
 from numerics import SCORE_TOL, assert_decisions_agree
+from test_candidates import candidate_pair_data, reverse_ratio_pairs
 
 pytestmark = pytest.mark.numerics  # rerun under other kernels (tests/test_other_kernels.py)
 
@@ -69,16 +72,20 @@ def test_small_input_nn_fallback():
     assert (out["matches0"] > -1).all()
 
 
-def test_default_candidates_are_the_nn_ratio_matches():
-    """Default protocol: the pruner sees exactly what NN-ratio (0.8, mutual) keeps, and passes a small set on."""
-    data = pair_data(60, 60, seed=5)
-    d0, d1 = data["descriptors0"], data["descriptors1"].clone()
-    d1[:, :, :20] = torch.nn.functional.normalize(d0[:, :, :20] + 0.05 * torch.randn(1, 128, 20), dim=1)
-    data.update(descriptors1=d1)
+@pytest.mark.parametrize("name", PRUNERS)
+def test_default_candidates_are_the_nn_ratio_matches(name):
+    """Default protocol: the pruner is given exactly what NN-ratio (0.8, mutual) keeps, and passes a small set on.
+
+    On the reverse-ratio case a -> b passes its own ratio test and is mutual, but b's ratio fails: hloc's NN-ratio
+    rejects it, and so must the pruner (a one-way ratio test with the mutual check would keep it)."""
+    desc0, desc1 = reverse_ratio_pairs()
+    data = candidate_pair_data(desc0, desc1)
     nn_ratio = matchers.get("nearest_neighbor")({"ratio_threshold": 0.8, "do_mutual_check": True})(data)["matches0"]
-    assert 0 < int((nn_ratio > -1).sum()) < 32
-    out = matchers.get("lecot")({"weights": "random"}).eval()(data)
+    assert int(nn_ratio[0, 0]) == -1 and int(nn_ratio[0, 3]) == 2
+    out = matchers.get(name)({"weights": "random"}).eval()(data)
     assert torch.equal(out["matches0"], nn_ratio)
+    mutual_only = matchers.get(name)({"weights": "random", "ratio_threshold": None}).eval()(data)
+    assert int(mutual_only["matches0"][0, 0]) == 0, "without the ratio test a -> b is mutual and kept"
 
 
 @pytest.mark.parametrize("name", PRUNERS)
@@ -102,22 +109,60 @@ def test_intrinsics_are_used_when_given(random_models):
 
 
 def test_ratio_prefilter_only_keeps_candidates_that_pass():
-    from matchers.pruner import candidates
     model = matchers.get("oanet")({"weights": "random", "ratio_threshold": 0.8, "small_input": "nn"}).eval()
     data = pair_data(60, 60, seed=5)
     d0, d1 = data["descriptors0"].clone(), data["descriptors1"].clone()
     d1[:, :, :30] = torch.nn.functional.normalize(d0[:, :, :30] + 0.05 * torch.randn(1, 128, 30), dim=1)
     data.update(descriptors1=d1)
-    _, ratio, _ = candidates(d0, d1)
-    out = model(data)
-    assert (ratio[0][out["matches0"][0] > -1] <= 0.8).all()
+    given = candidate_mask(nearest_neighbors(d0, d1), 0.8, None, mutual_check=True)
+    kept = model(data)["matches0"] > -1
+    assert kept.any() and not (kept & ~given).any()
 
 
+def planted_pair(n_in: int = 60, n_out: int = 40, seed: int = 0) -> tuple[dict, np.ndarray]:
+    """Keypoints of ``n_in`` 3D points seen by two calibrated cameras (R, t known) and ``n_out`` outliers at least
+    20 px from their epipolar line; descriptors make every keypoint of image 0 the 1-NN of its twin."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-2, 2, (n_in, 2)), rng.uniform(4, 8, n_in)]
+    R, t = cv2.Rodrigues(np.array([0.0, 0.15, 0.02]))[0], np.array([-1.0, 0.1, 0.05])
+
+    def project(P):
+        return (P @ K.T)[:, :2] / P[:, 2:]
+    kp0, kp1 = project(X), project(X @ R.T + t)
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
+    F = np.linalg.inv(K).T @ E @ np.linalg.inv(K)
+    out0, out1 = [], []
+    while len(out0) < n_out:
+        a, b = rng.uniform([0, 0], [640, 480], (2, 2))
+        line = F @ np.r_[a, 1.0]
+        if abs(line @ np.r_[b, 1.0]) / np.hypot(*line[:2]) > 20:
+            out0.append(a)
+            out1.append(b)
+    kp0, kp1 = np.r_[kp0, out0], np.r_[kp1, out1]
+    n = n_in + n_out
+    d0 = torch.nn.functional.normalize(torch.from_numpy(rng.normal(size=(1, 128, n))).float(), dim=1)
+    K_t = torch.from_numpy(K).float()[None]
+    data = {"keypoints0": torch.from_numpy(kp0).float()[None], "keypoints1": torch.from_numpy(kp1).float()[None],
+            "descriptors0": d0, "descriptors1": d0.clone(), "image_size0": torch.tensor([[640.0, 480.0]]),
+            "image_size1": torch.tensor([[640.0, 480.0]]), "K0": K_t, "K1": K_t}
+    return data, np.arange(n) < n_in
+
+
+@pytest.mark.parametrize("method", ["opencv", "pycolmap"])
 @pytest.mark.parametrize("name", PRUNERS)
-def test_ransac_post_step_runs(name):
-    model = matchers.get(name)({"weights": "random", **PAPER_PROTOCOL, "ransac": "opencv"}).eval()
-    out = model(pair_data(64, 64))
-    assert out["matches0"].shape == (1, 64)
+def test_ransac_post_step_removes_planted_outliers(name, method):
+    """The network is told to keep everything, so what is dropped is the post-step's decision."""
+    if method == "pycolmap":
+        pytest.importorskip("pycolmap")
+    data, inlier = planted_pair()
+    model = matchers.get(name)({"weights": "random", **PAPER_PROTOCOL, "ransac": method}).eval()
+    model.decide = lambda out: (torch.ones_like(out["residuals"], dtype=torch.bool),
+                                torch.full_like(out["residuals"], 0.5))
+    cv2.setRNGSeed(0)
+    kept = (model(data)["matches0"][0] == torch.arange(len(inlier))).numpy()
+    assert not kept[~inlier].any(), f"{int(kept[~inlier].sum())} planted outliers survived"
+    assert kept[inlier].mean() >= 0.9, f"only {int(kept[inlier].sum())} of {int(inlier.sum())} inliers kept"
 
 
 HLOC_STANDIN = '''
@@ -180,22 +225,6 @@ def test_register_with_hloc_loads_our_matchers_through_dynamic_load(tmp_path):
                          env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "ok"
-
-
-def test_blockwise_candidates_equal_the_full_matrix():
-    from matchers.nearest_neighbor import descriptor_similarity
-    from matchers.pruner import candidates
-    g = torch.Generator().manual_seed(11)
-    d0 = torch.nn.functional.normalize(torch.randn(2, 32, 300, generator=g), dim=1)
-    d1 = torch.nn.functional.normalize(torch.randn(2, 32, 250, generator=g), dim=1)
-    nn, ratio, mutual = candidates(d0, d1, block=64)
-    sim = descriptor_similarity(d0, d1)
-    top, idx = sim.topk(2, dim=-1)
-    dist = torch.sqrt(2 * (1 - top))
-    torch.testing.assert_close(nn, idx[..., 0])
-    torch.testing.assert_close(ratio, dist[..., 0] / dist[..., 1])
-    expected = torch.gather(sim.argmax(dim=1), 1, idx[..., 0]) == torch.arange(300)[None]
-    assert torch.equal(mutual, expected) and mutual.any()
 
 
 def test_lecot_decisions_residual_logit_and_their_union():

@@ -28,7 +28,9 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 import matchers
-from matchers.pruner import PAPER_PROTOCOL, candidates, ransac_filter
+from matchers.candidates import nearest_neighbors
+from matchers.protocol import RANSAC_THRESHOLD
+from matchers.pruner import PAPER_PROTOCOL, ransac_filter
 
 from .. import match as match_stage
 from .machine import DeviceError, check_device, machine, synchronize
@@ -39,7 +41,6 @@ SIZES = [512, 1000, 2000, 4096, 8192]
 IMAGE_SIZE = (1536.0, 1024.0)
 FOCAL = 1200.0
 INLIER_RATIO = 0.3
-RANSAC_THRESHOLD = 1e-3
 
 
 def gemm_rate(device: torch.device, shapes: list[tuple[int, int, int]], repeats: int) -> dict:
@@ -198,8 +199,7 @@ def bench_ransac(sizes, repeats, budget_s, log) -> list[dict]:
     for n in sizes:
         pair = two_view_pair(n, 0)
         data = matcher_inputs([pair], torch.device("cpu"))
-        nn, _, _ = candidates(data["descriptors0"], data["descriptors1"])
-        nn = nn[0].numpy()
+        nn = nearest_neighbors(data["descriptors0"], data["descriptors1"]).matches0[0].numpy()
         K = pair["K"].astype(np.float64)
         x0 = (pair["keypoints0"] - K[:2, 2]) / FOCAL
         x1 = (pair["keypoints1"][nn] - K[:2, 2]) / FOCAL

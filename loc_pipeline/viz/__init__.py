@@ -24,7 +24,7 @@ from .runs import (
     run_summaries, save_plots, worst_queries,
 )
 from .two_view import (
-    PairData, candidates, default_pair, epipolar_error_px, evaluate_pruners, lecot_stages, load_pair, localize_args,
-    matcher_conf, nn_candidates, pair_inputs, pair_precision_recall_table, precision_recall, run_matcher,
-    split_cameras,
+    PairData, candidates, default_pair, epipolar_error_px, evaluate_pruners, given_mask, lecot_stages, load_pair,
+    localize_args, matcher_conf, nn_candidates, pair_inputs, pair_precision_recall_table, precision_recall,
+    run_matcher, split_cameras,
 )

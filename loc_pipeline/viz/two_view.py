@@ -15,7 +15,7 @@ from .figures import GT_INLIER_PX, read_image
 from .tables import plot_table
 
 if TYPE_CHECKING:
-    import torch
+    from matchers.candidates import Candidates
 
 
 @dataclass
@@ -95,12 +95,17 @@ def candidates(pair: PairData) -> np.ndarray:
     return nn_candidates(pair)[0]
 
 
-def nn_candidates(pair: PairData) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
-    """Every 1-NN match (as ``candidates``), with Lowe's ratio and the mutual flag of each, as the pruners see them."""
-    from matchers.pruner import candidates as nn_search
-    nn, ratio, mutual = nn_search(pair.features[0]["descriptors"], pair.features[1]["descriptors"])
-    nn = nn[0].numpy()
-    return np.stack([np.arange(len(nn)), nn], 1), ratio, mutual
+def nn_candidates(pair: PairData) -> tuple[np.ndarray, Candidates]:
+    """Every 1-NN match (as ``candidates``) with its side information, as the matchers see them."""
+    from matchers.candidates import nearest_neighbors
+    found = nearest_neighbors(pair.features[0]["descriptors"], pair.features[1]["descriptors"])
+    nn = found.matches0[0].numpy()
+    return np.stack([np.arange(len(nn)), nn], 1), found
+
+
+def given_mask(model, pair: PairData) -> np.ndarray:
+    """Which 1-NN matches (rows of ``candidates``) a pruner ``model`` is given under its conf."""
+    return model.given(nn_candidates(pair)[1])[0].numpy()
 
 
 def matcher_conf(name: str, conf: Mapping | None = None) -> dict:
@@ -140,15 +145,16 @@ def run_matcher(name: str, pair: PairData, conf: Mapping | None = None) -> dict:
 def lecot_stages(model, pair: PairData) -> dict:
     """LeCoT's survivors over the 1-NN matches: ``masks`` for its candidates (N), N/2, N/4 and the final inliers.
 
-    Feeds the net exactly what ``matchers.lecot`` does with the model's conf (its candidates, coordinates
-    normalized with K when known), so the last mask equals the matcher's ``matches0``. ``residuals`` are over
-    the candidates; a set below the net's minimum is passed on whole or dropped, as ``small_input`` says.
+    Feeds the matcher's :meth:`~matchers.pruner.PrunerMatcher.prune` exactly what ``matchers.lecot`` does with the
+    model's conf (its candidates, coordinates normalized with K when known), so the last mask equals the matcher's
+    ``matches0``. ``residuals`` are over the candidates; a set below the net's minimum is passed on whole or
+    dropped, as ``small_input`` says.
     """
     import torch
-    from matchers.pruner import given_candidates, normalized_coordinates
+    from matchers.pruner import normalized_coordinates
     data = pair_inputs(pair)
-    cand, ratio, mutual = nn_candidates(pair)
-    given = np.nonzero(given_candidates(ratio, mutual, model.conf)[0].numpy())[0]
+    cand, found = nn_candidates(pair)
+    given = np.nonzero(model.given(found)[0].numpy())[0]
     n_all, n = len(cand), len(given)
 
     def over_all(local: np.ndarray) -> np.ndarray:
@@ -164,12 +170,11 @@ def lecot_stages(model, pair: PairData) -> dict:
     x1, _ = normalized_coordinates(data, "1")
     sel = torch.from_numpy(cand[given])
     xs = torch.cat([x0[0, sel[:, 0]], x1[0, sel[:, 1]]], -1)[None, None]
-    with torch.no_grad():
-        out = model.net(xs)
-    masks = [over_all(idx[0].numpy()) for idx in out["indices"]]
-    residuals = out["residuals"][0].numpy()
-    final = over_all(np.nonzero(model.decide(out)[0][0].numpy())[0])
-    return {"candidates": cand, "masks": [over_all(np.arange(n)), *masks, final], "residuals": residuals,
+    pruned = model.prune(xs, found.ratio0[:, given], found.mutual[:, given])
+    masks = [over_all(idx[0].numpy()) for idx in pruned.outputs["indices"]]
+    final = over_all(np.nonzero(pruned.inliers[0].numpy())[0])
+    return {"candidates": cand, "masks": [over_all(np.arange(n)), *masks, final],
+            "residuals": pruned.outputs["residuals"][0].float().numpy(),
             "captions": [label, f"after pruning block 1: N/2 = {int(masks[0].sum())}",
                          f"after pruning block 2: N/4 = {int(masks[1].sum())}",
                          f"kept by the {model.conf['decision']} rule on all N: {int(final.sum())}"]}
@@ -204,6 +209,7 @@ def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot", "oanet", "cne
     ``checkpoints`` adds rows ``{label: (model name, checkpoint path)}``, e.g. a training run's model_best.pth.
     """
     import cv2
+    from matchers.protocol import RATIO_THRESHOLD
     from matchers.pruner import bundled_weights
     from matchers.training import evaluate as tev, metrics
     from matchers.training.data import read_pairs
@@ -215,15 +221,16 @@ def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot", "oanet", "cne
             warnings.warn(f"{name}: no weights at {path}; left out of the table", stacklevel=2)
             continue
         cv2.setRNGSeed(seed)
-        results.append((name, metrics.summarize(tev.evaluate_model(tev.load_model(name, path), name, pairs))))
+        results.append((name, metrics.summarize(tev.evaluate_model(tev.pruner(name, path), name, pairs))))
     for label, (name, path) in (checkpoints or {}).items():
         cv2.setRNGSeed(seed)
-        results.append((label, metrics.summarize(tev.evaluate_model(tev.load_model(name, path), name, pairs))))
+        results.append((label, metrics.summarize(tev.evaluate_model(tev.pruner(name, path), name, pairs))))
     if baselines:
         cv2.setRNGSeed(seed)
         results.append(("NN + RANSAC", metrics.summarize(tev.evaluate_baseline(pairs))))
         cv2.setRNGSeed(seed)
-        results.append(("NN-ratio(0.8) + RANSAC", metrics.summarize(tev.evaluate_baseline(pairs, 0.8))))
+        results.append((f"NN-ratio({RATIO_THRESHOLD:g}) + RANSAC",
+                        metrics.summarize(tev.evaluate_baseline(pairs, RATIO_THRESHOLD))))
     return results, len(pairs)
 
 

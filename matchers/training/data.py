@@ -13,6 +13,9 @@ import h5py
 import numpy as np
 import torch
 
+from matchers.candidates import stored_candidate_mask
+from matchers.protocol import RATIO_THRESHOLD
+
 KEYS = ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
 SHAPES = {
     "xs": lambda n: (1, n, 4),
@@ -103,17 +106,37 @@ def read_pairs(path: str | Path) -> list[dict]:
 
 
 CANDIDATES = ("nn", "ratio-mutual", "union")
-RATIO = 0.8
+RATIO = RATIO_THRESHOLD
+
+
+def _needs_ratios1(source) -> str:
+    return (f"{source} has no 'ratios1' (each neighbour's own ratio), which hloc's mutual NN-ratio rule needs for "
+            "--candidates ratio-mutual or union: re-dump it with python -m loc_pipeline.dump")
+
+
+def check_candidates(path: str | Path, candidates: str = "nn") -> None:
+    """Refuse, naming the file, a dump that lacks what ``candidates`` needs (``ratios1`` for the NN-ratio rule)."""
+    if candidates not in CANDIDATES:
+        raise ValueError(f"candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
+    if candidates == "nn":
+        return
+    with h5py.File(path, "r") as f:
+        if "ratios1" not in f or len(f["ratios1"]) != len(f["xs"]):
+            raise ValueError(_needs_ratios1(path))
 
 
 def candidate_mask(pair: dict, candidates: str = "nn") -> np.ndarray:
-    """Which 1-NN correspondences of a dump pair a pruner sees: all (``nn``, ``union``), or those with Lowe's
-    ratio d1/d2 <= 0.8 that are mutual nearest neighbours (``ratio-mutual``, the matcher's default pre-filter)."""
+    """Which 1-NN correspondences of a dump pair a pruner sees: all (``nn``, ``union``), or those hloc's
+    NN-ratio (0.8) with the mutual check keeps (``ratio-mutual``, the matcher's default pre-filter), by
+    :func:`matchers.candidates.stored_candidate_mask` on the stored ``ratios``, ``ratios1`` and ``mutuals``: the
+    matcher's own candidates up to float rounding of a ratio exactly at the threshold."""
     n = pair["xs"].reshape(-1, 4).shape[0]
     if candidates in ("nn", "union"):
         return np.ones(n, bool)
     if candidates == "ratio-mutual":
-        return (pair["ratios"].reshape(-1) <= RATIO) & (pair["mutuals"].reshape(-1) > 0.5)
+        if "ratios1" not in pair:
+            raise ValueError(_needs_ratios1("this dump pair"))
+        return stored_candidate_mask(pair["ratios"], pair["mutuals"], pair["ratios1"], RATIO_THRESHOLD, True)
     raise ValueError(f"candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
 
 
@@ -154,6 +177,8 @@ class CorrespondenceDataset(torch.utils.data.Dataset):
     def __init__(self, path: str | Path, virtual: bool = True, max_pairs: int | None = None,
                  candidates: str = "nn", min_corr: int = 0):
         self.path = Path(path)
+        if candidates == "ratio-mutual":
+            check_candidates(self.path, candidates)
         self.pairs = read_pairs(self.path)
         if max_pairs is not None:
             self.pairs = self.pairs[:max_pairs]

@@ -2,13 +2,16 @@
 
 ``python -m matchers.training.evaluate --model lecot oanet cne --data castle.h5`` prints one markdown row per
 method: precision/recall/F-score against ``ys < 1e-4`` and mAP5°/mAP20° with and without RANSAC, plus the
-baselines NN + RANSAC, NN-ratio(0.8) + RANSAC and NN-ratio(0.8, mutual) + RANSAC in the same run. ``lecot:logit``
-and ``lecot:residual_or_logit`` evaluate LeCoT with the matcher's other inlier decisions (``matchers.lecot``); plain
-``lecot`` is the paper's rule. ``--candidates ratio-mutual`` feeds the networks only the correspondences that pass
-the ratio test (0.8) and the mutual check, as the localization configs' pre-filter does; recall is still counted
-against every ground-truth inlier of the 1-NN set, and a pair with fewer candidates than the network accepts keeps
-them all (the matcher's ``small_input: nn``). ``--candidates union`` runs the networks on every 1-NN match and also keeps
-the NN-ratio (0.8, mutual) matches whatever they decide (measured, not a matcher option: ``docs/results.md``).
+baselines NN + RANSAC, NN-ratio(0.8) + RANSAC and NN-ratio(0.8, mutual) + RANSAC in the same run. Each network
+decides as its registered matcher does (:meth:`matchers.pruner.PrunerMatcher.prune`, without the RANSAC
+post-step); without RANSAC the pose is recovered from its ê on the correspondences it scores highest. Plain
+``lecot`` is the paper's rule; ``lecot:logit`` and ``lecot:residual_or_logit`` evaluate the matcher's other inlier
+decisions (``matchers.lecot``). ``--candidates ratio-mutual`` feeds the networks only the correspondences hloc's
+NN-ratio (0.8, mutual) keeps, as the localization configs' pre-filter does (``data.candidate_mask``: it needs
+a dump with ``ratios1``); recall is still counted against every ground-truth inlier of the 1-NN set, and a pair
+with fewer candidates than the network accepts keeps them all (the matcher's ``small_input: nn``).
+``--candidates union`` runs the networks on every 1-NN match and also keeps the NN-ratio (0.8, mutual) matches
+whatever they decide (measured, not a matcher option: ``docs/results.md``).
 """
 from __future__ import annotations
 
@@ -21,71 +24,63 @@ import cv2
 import numpy as np
 import torch
 
+import matchers
+from matchers.candidates import stored_candidate_mask
+from matchers.protocol import GT_INLIER_THRESHOLD, RATIO_THRESHOLD
+from matchers.pruner import PAPER_PROTOCOL, PrunerMatcher
+
 from . import metrics
-from .data import CANDIDATES, RATIO, candidate_mask, read_pairs
+from .data import CANDIDATES, candidate_mask, check_candidates, read_pairs
 
 MODELS = ("lecot", "oanet", "cne")
+CANDIDATE_CONF = {"ratio-mutual": {}, "nn": PAPER_PROTOCOL, "union": PAPER_PROTOCOL}
+"""The matcher's candidate settings for each ``--candidates``: they select the bundled weights trained on such
+candidates (the candidates themselves are the dump's, chosen by :func:`candidate_mask`)."""
+
+
+def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
+           decision: str = "residual") -> PrunerMatcher:
+    """The registered matcher ``name`` with ``weights`` (default: the bundled file selected for ``candidates``),
+    deciding by LeCoT's ``decision`` (the paper's ``residual`` by default), without the RANSAC post-step."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
+    if name != "lecot" and decision != "residual":
+        raise ValueError(f"{name}:{decision}: only lecot has other inlier decisions")
+    conf = {"weights": str(weights) if weights else "bundled", **CANDIDATE_CONF[candidates], "ransac": None}
+    if name == "lecot":
+        conf["decision"] = decision
+    return matchers.get(name)(conf).eval()
 
 
 def build_model(name: str) -> torch.nn.Module:
-    """A fresh network by name (OANet without side channels, as trained here)."""
-    from matchers.nets import CNeNet, LeCoTNet, OANetNet
-
-    if name == "lecot":
-        return LeCoTNet()
-    if name == "oanet":
-        return OANetNet(side_channels=0)
-    if name == "cne":
-        return CNeNet()
-    raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
+    """A fresh network by name, as its matcher builds it (OANet without side channels)."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
+    return matchers.get(name)({"weights": "random"}).net
 
 
 def load_model(name: str, weights: str | Path | None = None, candidates: str = "nn") -> torch.nn.Module:
-    """Load a training checkpoint, or the bundled fp16 weights selected for ``candidates``, as float32."""
-    from matchers.pruner import bundled_weights
-    path = Path(weights) if weights else bundled_weights(name, "ratio-mutual" if candidates == "ratio-mutual" else "nn")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else ckpt
-    state = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in state.items()}
-    from matchers.nets import CNeNet, LeCoTNet, OANetNet
-
-    if name == "lecot":
-        net = LeCoTNet.load_official({"state_dict": state})
-    elif name == "oanet":
-        net = OANetNet.load_official({"state_dict": state})
-    elif name == "cne":
-        net = CNeNet()
-        net.load_state_dict(state, strict=True)
-    else:
-        raise ValueError(f"unknown model '{name}'")
-    return net.eval()
+    """The network of :func:`pruner` (a training checkpoint, or the bundled weights selected for ``candidates``)."""
+    return pruner(name, weights, candidates).net
 
 
-@torch.no_grad()
-def predict(net: torch.nn.Module, name: str, xs: np.ndarray, decision: str = "residual") -> dict:
-    """Run one pair (N,4): inlier mask by the official rule (LeCoT: or ``decision``), ê, and scores for the
-    non-RANSAC decomposition."""
-    x = torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None]
-    out = net(x)
-    E = out["essential"][0].double().numpy()
-    if name == "lecot":
-        res = out["residuals"][0].double().numpy()
-        mask = res < metrics.OBJ_GEOD_TH
-        if decision != "residual":
-            by_logit = out["logits"][1][0].double().numpy() > 0
-            mask = by_logit if decision == "logit" else mask | by_logit
-            return {"mask": mask, "E": E, "scores": res, "ascending": True}
-        return {"mask": mask, "ransac_mask": res < min(metrics.OBJ_GEOD_TH, float(res.max())),
-                "E": E, "scores": res, "ascending": True}
-    logit = out["logits"][-1][0].double().numpy()
-    return {"mask": logit > 0, "ransac_mask": logit >= max(0.0, float(logit.min())), "E": E,
-            "scores": logit, "ascending": False}
+def predict(model: PrunerMatcher, xs: np.ndarray, ratio: np.ndarray, mutual: np.ndarray) -> dict:
+    """The matcher's decision on one pair (N, 4): inlier ``mask``, ê and the network's ``scores`` (larger = more
+    likely an inlier) for the non-RANSAC decomposition."""
+    pruned = model.prune(torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None],
+                         torch.from_numpy(np.asarray(ratio, np.float32))[None],
+                         torch.from_numpy(np.asarray(mutual) > 0.5)[None])
+    return {"mask": pruned.inliers[0].cpu().numpy(), "E": pruned.outputs["essential"][0].double().cpu().numpy(),
+            "scores": pruned.score[0].double().cpu().numpy()}
 
 
-def evaluate_model(net, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
+def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
                    rng: np.random.Generator | None = None, decision: str = "residual",
                    candidates: str = "nn") -> list[dict]:
-    """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC) of one network."""
+    """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC) of one matcher (:func:`pruner`), or of a bare
+    network (one being trained), which then decides as matcher ``name`` with ``decision``."""
+    if not isinstance(model, PrunerMatcher):
+        model = matchers.get(name).around(model, {"decision": decision} if name == "lecot" else {})
     rows = []
     for p in pairs:
         xs_all, ys_all = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
@@ -94,43 +89,47 @@ def evaluate_model(net, name: str, pairs: list[dict], ransac: bool = True, max_c
             idx = idx[np.sort((rng or np.random.default_rng(0)).choice(len(idx), max_corr, replace=False))]
         xs, ys = xs_all[idx], ys_all[idx]
         dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
-        if len(xs) >= net.min_points:
-            pr = predict(net, name, xs, decision)
+        if len(xs) >= model.net.min_points:
+            pr = predict(model, xs, p["ratios"].reshape(-1)[idx], p["mutuals"].reshape(-1)[idx])
         else:
             pr = {"mask": np.ones(len(xs), bool), "E": None}
         if candidates == "union":
-            also = candidate_mask(p, "ratio-mutual")[idx]
-            pr = {**pr, "mask": pr["mask"] | also, "ransac_mask": pr.get("ransac_mask", pr["mask"]) | also}
-        if candidates in ("nn", "union"):
-            prec, rec = metrics.precision_recall(pr["mask"], ys)
-        else:
-            tp = float(np.sum(pr["mask"] & (ys < metrics.OBJ_GEOD_TH)))
-            prec = tp / max(float(pr["mask"].sum()), 1.0)
-            rec = tp / max(float(np.sum(ys_all < metrics.OBJ_GEOD_TH)), 1.0)
-        row = {"prec": prec, "rec": rec}
-        if pr["E"] is None:
-            row.update(err_q_noransac=metrics.FAIL[0], err_t_noransac=metrics.FAIL[1])
-        else:
-            eq, et = metrics.eval_nondecompose(xs[:, :2], xs[:, 2:], pr["E"], dR, dt, pr["scores"], pr["ascending"])
-            row.update(err_q_noransac=eq, err_t_noransac=et)
-        if ransac:
-            m = pr.get("ransac_mask", pr["mask"])
-            eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=m)
-            row.update(err_q_ransac=eq, err_t_ransac=et)
-        rows.append(row)
+            pr["mask"] = pr["mask"] | candidate_mask(p, "ratio-mutual")[idx]
+        rows.append(_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates == "ratio-mutual"))
     return rows
 
 
+def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool) -> dict:
+    """One pair's P/R (recall against every GT inlier of the 1-NN set when ``relative``) and pose errors."""
+    if relative:
+        tp = float(np.sum(pr["mask"] & (ys < GT_INLIER_THRESHOLD)))
+        prec = tp / max(float(pr["mask"].sum()), 1.0)
+        rec = tp / max(float(np.sum(ys_all < GT_INLIER_THRESHOLD)), 1.0)
+    else:
+        prec, rec = metrics.precision_recall(pr["mask"], ys)
+    row = {"prec": prec, "rec": rec}
+    if pr["E"] is None:
+        row.update(err_q_noransac=metrics.FAIL[0], err_t_noransac=metrics.FAIL[1])
+    else:
+        eq, et = metrics.eval_nondecompose(xs[:, :2], xs[:, 2:], pr["E"], dR, dt, pr["scores"])
+        row.update(err_q_noransac=eq, err_t_noransac=et)
+    if ransac:
+        eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=pr["mask"])
+        row.update(err_q_ransac=eq, err_t_ransac=et)
+    return row
+
+
 def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: bool = False) -> list[dict]:
-    """NN (+ ratio test, + mutual check) + RANSAC rows; the mask is all correspondences, those with
-    ``ratio d1/d2 < ratio``, and of those the mutual nearest neighbours."""
+    """NN (+ ratio test, + mutual check) + RANSAC rows; the mask is all correspondences, or those hloc's
+    ``nearest_neighbor`` keeps with ``ratio_threshold: ratio`` and ``do_mutual_check: mutual``."""
     rows = []
     for p in pairs:
         xs = p["xs"].reshape(-1, 4)
         ys = p["ys"].reshape(-1)
-        mask = np.ones(len(xs), bool) if ratio is None else p["ratios"].reshape(-1) <= ratio
-        if mutual:
-            mask &= p["mutuals"].reshape(-1) > 0.5
+        if ratio is None and not mutual:
+            mask = np.ones(len(xs), bool)
+        else:
+            mask = stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), ratio, mutual)
         prec, rec = metrics.precision_recall(mask, ys)
         eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask)
         rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et})
@@ -165,14 +164,15 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=1, help="evaluate the methods in this many processes")
     p.add_argument("--candidates", choices=CANDIDATES, default="nn",
                    help="what the networks see: every 1-NN correspondence (nn, the OANet protocol), only those that "
-                        "pass ratio 0.8 and the mutual check (ratio-mutual), or every 1-NN correspondence with the "
-                        "ratio-mutual ones kept whatever the network says (union)")
+                        f"pass hloc's ratio test ({RATIO_THRESHOLD:g}, both ways) and the mutual check (ratio-mutual), "
+                        "or every 1-NN correspondence with the ratio-mutual ones kept whatever the network says "
+                        "(union)")
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
     jobs = [(name, a.weights[i] if a.weights else None) for i, name in enumerate(a.model)]
     if not a.no_baselines:
-        jobs += [("NN + RANSAC", None), ("NN-ratio(0.8) + RANSAC", None), ("NN-ratio(0.8, mutual) + RANSAC", None)]
+        jobs += [(baseline, None) for baseline in BASELINES]
     spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads, a.candidates)
     if a.workers > 1:
         import multiprocessing as mp
@@ -187,37 +187,51 @@ def main(argv=None) -> int:
     return 0
 
 
-def _load_pairs(path, max_pairs):
+def _load_pairs(path, max_pairs, candidates: str = "nn"):
+    check_candidates(path, candidates)
     pairs = read_pairs(path)
     return pairs[:max_pairs] if max_pairs else pairs
 
 
+NN_RATIO = f"NN-ratio({RATIO_THRESHOLD:g})"
+NN_RATIO_MUTUAL = f"NN-ratio({RATIO_THRESHOLD:g}, mutual)"
+BASELINES = {"NN + RANSAC": {}, f"{NN_RATIO} + RANSAC": {"ratio": RATIO_THRESHOLD},
+             f"{NN_RATIO_MUTUAL} + RANSAC": {"ratio": RATIO_THRESHOLD, "mutual": True}}
+
+
 def _run_job(job, spec):
-    """One method (network or baseline) on the dump; returns (name, summary) or None if its weights are absent."""
+    """One method (network or baseline) on the dump; returns (name, summary) or None if its weights are absent
+    (or, for the mutual NN-ratio baseline, the dump's reverse ratios)."""
     (name, weights), (data, max_pairs, seed, ransac, threads, candidates) = job, spec
     if threads:
         torch.set_num_threads(threads)
-    pairs = _load_pairs(data, max_pairs)
+    if name in BASELINES:
+        needs = "ratio-mutual" if BASELINES[name].get("mutual") else "nn"
+    else:
+        needs = candidates
+    try:
+        pairs = _load_pairs(data, max_pairs, needs)
+    except ValueError as e:
+        if name not in BASELINES:
+            raise
+        print(f"skipping {name}: {e}", file=sys.stderr)
+        return None
     cv2.setRNGSeed(seed)
     t0 = time.time()
-    if name == "NN + RANSAC":
-        rows = evaluate_baseline(pairs)
-    elif name == "NN-ratio(0.8) + RANSAC":
-        rows = evaluate_baseline(pairs, RATIO)
-    elif name == "NN-ratio(0.8, mutual) + RANSAC":
-        rows = evaluate_baseline(pairs, RATIO, mutual=True)
+    if name in BASELINES:
+        rows = evaluate_baseline(pairs, **BASELINES[name])
     else:
         model, _, decision = name.partition(":")
         try:
-            net = load_model(model, weights, candidates)
+            matcher = pruner(model, weights, candidates, decision or "residual")
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
-        rows = evaluate_model(net, model, pairs, ransac=ransac, decision=decision or "residual", candidates=candidates)
+        rows = evaluate_model(matcher, model, pairs, ransac=ransac, candidates=candidates)
         if candidates == "ratio-mutual":
-            name = f"{name} on NN-ratio(0.8, mutual) candidates"
+            name = f"{name} on {NN_RATIO_MUTUAL} candidates"
         elif candidates == "union":
-            name = f"{name} ∪ NN-ratio(0.8, mutual)"
+            name = f"{name} ∪ {NN_RATIO_MUTUAL}"
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
     return label, metrics.summarize(rows)
