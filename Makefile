@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH ?= torch==2.13.0
 
-.PHONY: demo test install clean
+.PHONY: demo test install clean results
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
+
+# Every table of docs/results.md, regenerated into outputs/results/results.md (hours of CPU; see --list).
+results: $(VENV)/.installed
+	$(PY) -m loc_pipeline.bench.results --out outputs/results
 
 clean:
 	rm -rf outputs datasets/synthetic
