@@ -80,6 +80,8 @@ KITTI2_PAIRS = ("--set", "pairs.db.method=poses", "--set", "pairs.db.num_matched
                 "--set", "pairs.loc.num_matched=10")
 VLAD10 = ("--set", "pairs.loc.method=vlad", "--set", "pairs.loc.num_matched=10")
 PRUNERS = ("lecot", "oanet", "cne")
+PAPER_PROTOCOL = ("--set", "matcher.ratio_threshold=null", "--set", "matcher.do_mutual_check=false",
+                  "--set", "matcher.small_input=none", "--set", "matcher.decision=residual")
 CASTLE_DUMP = Step("dump", ("loc_pipeline.dump", *STRECHA[:2], "--data-dir", "../shared/data/strecha/castle-P19",
                             "--out", "$RUNS/dumps/castle.h5"), creates="$RUNS/dumps/castle.h5")
 KITTI2_DUMP = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0.5", "--night-seed", "2",
@@ -102,6 +104,9 @@ def sections() -> list[Section]:
         Section("embedded-matchers", "The embedded scene, every matcher", (nn_4096, *(
             localize(m, "synthetic-4096", "--matcher", m) for m in (*PRUNERS, "NN-mutual"))),
             tables.render_matcher_rows, 25),
+        Section("embedded-paper-protocol", "The embedded scene, LeCoT with the papers' protocol", (
+            nn_4096, localize("lecot, the papers' protocol", "synthetic-4096", "--matcher", "lecot", *PAPER_PROTOCOL)),
+            tables.render_matcher_rows, 50),
         Section("embedded-1024", "The embedded scene at 1024 keypoints, NN-ratio",
                 (localize("NN-ratio", "synthetic-1024", "--set", "extract.max_keypoints=1024"),),
                 tables.render_matcher_rows, 2),
@@ -122,6 +127,7 @@ def sections() -> list[Section]:
             KITTI2_DUMP,
             evaluate("ratio-mutual", "kitti2_val.h5", ("lecot:residual_or_logit", "lecot", "lecot:logit", "oanet",
                                                        "cne"), "--candidates", "ratio-mutual", "--no-baselines"),
+            evaluate("union", "kitti2_val.h5", ("lecot",), "--candidates", "union", "--no-baselines"),
             evaluate("nn", "kitti2_val.h5", ("lecot", "lecot:logit", "lecot:residual_or_logit", "oanet", "cne"))),
             tables.render_evaluator_rows, 25, needs=("../shared/data/train/kitti-2",)),
         Section("vlad-embedded", "VLAD retrieval against exhaustive query pairs, the embedded scene", (
