@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import shared_path
 from loc_pipeline.bench import results, results_tables
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,6 +131,15 @@ def test_amp_lines_become_the_doc_row(tmp_path):
     section = registry()["lecot-bf16"]
     row = section.render(section, tmp_path, tmp_path).splitlines()[-1]
     assert row in doc_section("lecot-bf16")
+
+
+def test_south_building_queries_are_every_25th_image_from_the_13th_with_the_scaled_camera(tmp_path):
+    images = sorted(p.name for p in shared_path("data", "train", "south-building", "images").iterdir())
+    results.write_south_queries(tmp_path)
+    lines = [line.split() for line in (tmp_path / "south-queries.txt").read_text().splitlines()]
+    assert [line[0] for line in lines] == [images[i] for i in (12, 37, 62, 87, 112)]
+    assert {tuple(line[1:]) for line in lines} == {("SIMPLE_RADIAL", "1200", "900", "999.875", "600", "450",
+                                                    "-0.0204997")}
 
 
 def test_a_section_without_its_data_is_skipped(tmp_path, capsys):
