@@ -13,8 +13,8 @@ from loc_pipeline.bench import results, results_tables
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "results.md"
 
-# The table.md that `python -m loc_pipeline.localize --outputs outputs/results/synthetic-4096` wrote
-# (the embedded scene, NN-ratio, 4096 keypoints).
+# The table.md that `python -m loc_pipeline.bench.results --only embedded-nn-ratio` made on 2026-12-17 (AMD EPYC):
+# the embedded scene, NN-ratio, 4096 keypoints, byte for byte.
 REAL_TABLE_MD = """\
 **synthetic · nearest_neighbor**
 
