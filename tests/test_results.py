@@ -25,6 +25,17 @@ REAL_TABLE_MD = """\
 | all | 85.0 | 90.0 | 90.0 | 20/20 | 0.022 m, 0.11° |
 """
 
+# The table.md of `--only embedded-1024` on the same day: one night query without a pose.
+REAL_TABLE_MD_1024 = """\
+**synthetic · nearest_neighbor**
+
+| condition | (0.25m, 2°) | (0.5m, 5°) | (5m, 10°) | localized | median e_t, e_R |
+|---|---|---|---|---|---|
+| day | 90.0 | 90.0 | 90.0 | 10/10 | 0.006 m, 0.03° |
+| night | 50.0 | 50.0 | 50.0 | 9/10 | 11.426 m, 21.38° |
+| all | 70.0 | 70.0 | 70.0 | 19/20 | 0.041 m, 0.21° |
+"""
+
 
 def registry() -> dict[str, results.Section]:
     return {s.name: s for s in results.sections()}
@@ -94,6 +105,14 @@ def test_nn_ratio_row_from_a_real_table_md_is_the_doc_row(tmp_path):
     head, rule, row = one.render(one, tmp_path, tmp_path).splitlines()
     assert row == "| NN-ratio | 100 / 100 / 100 | 70 / 80 / 80 |"
     assert "\n".join([head, rule, row]) in doc_section("embedded-matchers")
+
+
+def test_1024_row_from_a_real_table_md_is_the_doc_row(tmp_path):
+    section = registry()["embedded-1024"]
+    write_run(tmp_path, section.steps[0].key, REAL_TABLE_MD_1024)
+    table = section.render(section, tmp_path, tmp_path)
+    assert table.splitlines()[-1] == "| NN-ratio | 90 / 90 / 90 | 50 / 50 / 50 (9/10 localized) |"
+    assert table in doc_section("embedded-1024")
 
 
 def test_rows_say_when_queries_got_no_pose():
