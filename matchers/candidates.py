@@ -61,45 +61,109 @@ def descriptor_similarity(desc0: Tensor, desc1: Tensor) -> Tensor:
     return torch.einsum("bdn,bdm->bnm", desc0.float(), desc1.float())
 
 
-def _top2(sim: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Best index, best and second-best similarity along the last dim (second = -inf when there is one)."""
-    k = min(2, sim.shape[-1])
-    top, idx = sim.topk(k, dim=-1)
-    second = top[..., 1] if k == 2 else torch.full_like(top[..., 0], -float("inf"))
-    return idx[..., 0], top[..., 0], second
+ROW_CHUNK, COLUMN_CHUNK = 256, 16
+"""Elements per chunk whose maxima locate the top two: long along a contiguous row (a cheap vectorized maximum),
+short down a column (the best chunk's elements are read with a stride)."""
+
+
+def _finish(win: Tensor, dim: int, start: Tensor, other: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Index, best and second best from the best chunk ``win`` (its first element at ``start``) and ``other``, the
+    maximum of every other chunk."""
+    best, pos = win.max(dim, keepdim=True)
+    inside = win.scatter_(dim, pos, -float("inf")).amax(dim)
+    return start + pos.squeeze(dim), best.squeeze(dim), torch.maximum(inside, other)
+
+
+def _row_top2(x: Tensor, chunk: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Best index, best and second-best value of every row of a contiguous (R, G * chunk) ``x``.
+
+    One vectorized pass takes the maximum of every ``chunk`` consecutive elements; the top two lie in the best chunk
+    and the maximum of the second-best one, so only the best chunk is read again. Values are exact (a maximum rounds
+    nothing); a tie goes to the lowest index, as ``torch.max`` does (``topk``'s order of ties is unspecified).
+    """
+    rows, n = x.shape
+    cmax = x.view(rows, n // chunk, chunk).amax(-1)
+    group = cmax.argmax(-1, keepdim=True)
+    other = cmax.scatter_(-1, group, -float("inf")).amax(-1)
+    first = torch.arange(0, rows * n, n, device=x.device)
+    win = x.view(-1, chunk).index_select(0, first // chunk + group[:, 0])
+    return _finish(win, 1, group[:, 0] * chunk, other)
+
+
+def _column_top2(x: Tensor, chunk: int) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_row_top2` down the columns of a contiguous (G * chunk, N) ``x``: the chunks' maxima are taken across
+    whole rows, and the best chunk of every column is read with ``take``, column index innermost."""
+    n_rows, n = x.shape
+    cmax = x.view(n_rows // chunk, chunk, n).amax(1)
+    group = cmax.argmax(0)
+    other = cmax.scatter_(0, group[None], -float("inf")).amax(0)
+    start = group * chunk
+    columns = torch.arange(n, device=x.device)
+    offsets = (start * n + columns)[None] + torch.arange(0, chunk * n, n, device=x.device)[:, None]
+    return _finish(torch.take(x, offsets), 0, start, other)
 
 
 def _sq_dist(best: Tensor, second: Tensor) -> Tensor:
     return torch.stack([2 * (1 - best), 2 * (1 - second)], dim=-1)
 
 
+def _merge_columns(col: list[Tensor], arg: Tensor, best: Tensor, second: Tensor) -> None:
+    """Fold a block's top two of every column into the running ``col`` = [arg, best, second] (earlier rows win ties)."""
+    new_best = best > col[1]
+    col[2] = torch.where(new_best, torch.maximum(col[1], second), torch.maximum(col[2], best))
+    col[0] = torch.where(new_best, arg, col[0])
+    col[1] = torch.where(new_best, best, col[1])
+
+
+def _padded(desc: Tensor, multiple: int) -> Tensor:
+    """(N, D) rows of the (D, N) descriptors, zero rows appended up to a multiple of ``multiple``."""
+    n = desc.shape[-1]
+    out = desc.new_zeros((-(-n // multiple) * multiple, desc.shape[0]))
+    out[:n] = desc.t()
+    return out
+
+
+def _one_pair(desc0: Tensor, desc1: Tensor, block: int) -> tuple[Tensor, ...]:
+    """Row top two (arg, best, second) and column top two of the similarity of (D, N0) and (D, N1) descriptors.
+
+    Both sides are padded to whole chunks; the padded similarities are set to -inf, so they never win and give the
+    second best -inf when an image has a single keypoint.
+    """
+    n0, n1 = desc0.shape[-1], desc1.shape[-1]
+    rows, right = _padded(desc0, COLUMN_CHUNK), _padded(desc1, ROW_CHUNK).t()
+    m0, m1, dev = rows.shape[0], right.shape[1], desc0.device
+    block = min(-(-block // COLUMN_CHUNK) * COLUMN_CHUNK, m0)
+    row = [torch.empty(m0, dtype=torch.long, device=dev), torch.empty(m0, device=dev), torch.empty(m0, device=dev)]
+    col = [torch.zeros(m1, dtype=torch.long, device=dev), torch.full((m1,), -float("inf"), device=dev),
+           torch.full((m1,), -float("inf"), device=dev)]
+    buffer = torch.empty((block, m1), device=dev)
+    for start in range(0, m0, block):
+        stop = min(start + block, m0)
+        sim = torch.mm(rows[start:stop], right, out=buffer[:stop - start])
+        sim[:, n1:] = -float("inf")
+        sim[max(n0 - start, 0):] = -float("inf")
+        for out, value in zip(row, _row_top2(sim, ROW_CHUNK)):
+            out[start:stop] = value
+        arg, best, second = _column_top2(sim, COLUMN_CHUNK)
+        _merge_columns(col, arg + start, best, second)
+    return (*(r[:n0] for r in row), *(c[:n1] for c in col))
+
+
 def nearest_neighbors(desc0: Tensor, desc1: Tensor, block: int = 1024) -> Candidates:
     """Candidates of image 0 in image 1 from descriptors (B, D, N0) and (B, D, N1); both images need a keypoint.
 
-    The similarity is computed ``block`` rows at a time and reduced to the top two of every row and every
-    column, so memory grows with ``block`` × N1, not N0 × N1.
+    The similarity is computed ``block`` rows at a time (rounded up to a multiple of ``COLUMN_CHUNK``) into one
+    reused buffer and reduced to the top two of every row and every column, so memory grows with ``block`` x N1,
+    not N0 x N1, and the matrix is written once and read about twice, from cache. The values are those of the
+    full-matrix ``topk`` (maxima are exact); a tie goes to the lowest index of image 1 for a row and of image 0
+    for a column.
     """
-    b, n0, n1 = desc0.shape[0], desc0.shape[-1], desc1.shape[-1]
+    n0, n1 = desc0.shape[-1], desc1.shape[-1]
     if n0 == 0 or n1 == 0:
         raise ValueError(f"nearest_neighbors needs keypoints in both images, got {n0} and {n1}")
-    device = desc0.device
-    nn0 = torch.empty((b, n0), dtype=torch.long, device=device)
-    best0 = torch.empty((b, n0), device=device)
-    second0 = torch.empty((b, n0), device=device)
-    col_best = torch.full((b, n1), -float("inf"), device=device)
-    col_second = torch.full((b, n1), -float("inf"), device=device)
-    col_arg = torch.zeros((b, n1), dtype=torch.long, device=device)
-    for start in range(0, n0, block):
-        sim = descriptor_similarity(desc0[..., start:start + block], desc1)
-        stop = start + sim.shape[1]
-        nn0[:, start:stop], best0[:, start:stop], second0[:, start:stop] = _top2(sim)
-        arg, best, second = _top2(sim.transpose(1, 2))
-        # the running top two of every column, merged with this block's (earlier rows win ties)
-        new_best = best > col_best
-        col_second = torch.where(new_best, torch.maximum(col_best, second), torch.maximum(col_second, best))
-        col_arg = torch.where(new_best, arg + start, col_arg)
-        col_best = torch.where(new_best, best, col_best)
-    mutual = torch.gather(col_arg, 1, nn0) == torch.arange(n0, device=device)[None]
+    pairs = [_one_pair(d0, d1, block) for d0, d1 in zip(desc0.float(), desc1.float())]
+    nn0, best0, second0, col_arg, col_best, col_second = (torch.stack(t) for t in zip(*pairs))
+    mutual = torch.gather(col_arg, 1, nn0) == torch.arange(n0, device=desc0.device)[None]
     back = _sq_dist(torch.gather(col_best, 1, nn0), torch.gather(col_second, 1, nn0))
     return Candidates(matches0=nn0, similarity=best0, sq_dist0=_sq_dist(best0, second0), sq_dist1=back,
                       mutual=mutual)
