@@ -83,3 +83,101 @@ def test_distance_threshold_acts_on_the_l2_distance():
     assert bool(candidate_mask(c, None, d + 1e-4, mutual_check=False)[0, 0])
     assert not bool(candidate_mask(c, None, d - 1e-4, mutual_check=False)[0, 0])
     assert np.isclose(d, np.linalg.norm(desc0[0, :, 0].numpy() - desc1[0, :, 0].numpy()), atol=1e-6)
+
+
+def full_matrix(d0, d1):
+    """The straightforward version: the whole similarity matrix and ``topk(2)`` along both of its dims."""
+    sim = torch.einsum("bdn,bdm->bnm", d0, d1)
+    rows, cols = sim.topk(2, dim=-1), sim.transpose(1, 2).topk(2, dim=-1)
+    return sim, rows, cols
+
+
+def assert_same_as_full_matrix(c, d0, d1):
+    sim, rows, cols = full_matrix(d0, d1)
+    assert torch.equal(c.matches0, rows.indices[..., 0])
+    assert torch.equal(c.mutual, torch.gather(cols.indices[..., 0], 1, c.matches0) == torch.arange(d0.shape[-1]))
+    # the kernel's block GEMM may round differently from the whole one on another CPU: compare to a few ulps
+    torch.testing.assert_close(c.sq_dist0, 2 * (1 - rows.values), rtol=1e-5, atol=1e-6)
+    back = torch.stack([torch.gather(cols.values[..., k], 1, c.matches0) for k in (0, 1)], -1)
+    torch.testing.assert_close(c.sq_dist1, 2 * (1 - back), rtol=1e-5, atol=1e-6)
+
+
+def hloc_matches(d0, d1, ratio):
+    """hloc's ``nearest_neighbor`` decisions on the full matrix (topk both ways, ratio test each way, mutual check)."""
+    from matchers.nearest_neighbor import find_nn, mutual_check
+    sim = torch.einsum("bdn,bdm->bnm", d0, d1)
+    return mutual_check(find_nn(sim, ratio, None)[0], find_nn(sim.transpose(1, 2), ratio, None)[0])
+
+
+@pytest.fixture(scope="module")
+def strecha_descriptors(tmp_path_factory):
+    """RootSIFT (4096 keypoints) of two Strecha fountain photos, as the extract stage writes them."""
+    import h5py
+
+    from loc_pipeline import extract
+    from tests.conftest import shared_path
+    images = shared_path("data", "strecha", "fountain-P11", "images")
+    path = extract.main({"max_keypoints": 4096}, images, tmp_path_factory.mktemp("features") / "features.h5",
+                        ["0000.jpg", "0002.jpg"])
+    with h5py.File(path, "r") as f:
+        return [torch.from_numpy(f[name]["descriptors"][()])[None].float() for name in ("0000.jpg", "0002.jpg")]
+
+
+@pytest.mark.parametrize("block", [100, 1024, 4096])
+def test_kernel_gives_the_full_matrix_candidates_on_real_features(strecha_descriptors, block):
+    d0, d1 = strecha_descriptors
+    assert d0.shape[-1] > 3000 and d1.shape[-1] > 3000
+    for a, b in ((d0, d1), (d1, d0)):
+        c = nearest_neighbors(a, b, block=block)
+        assert_same_as_full_matrix(c, a, b)
+        for ratio in (0.8, 0.9):
+            kept = torch.where(candidate_mask(c, ratio, None, mutual_check=True), c.matches0, -1)
+            hloc = hloc_matches(a, b, ratio)
+            assert torch.equal(kept, hloc) and int((kept > -1).sum()) > 100
+
+
+@pytest.mark.parametrize("n0,n1", [(1, 1), (1, 300), (17, 1), (255, 257), (300, 256), (16, 512), (33, 1000)])
+def test_sizes_that_are_not_whole_chunks(n0, n1):
+    torch.manual_seed(n0 * 1000 + n1)
+    d0 = torch.nn.functional.normalize(torch.randn(1, 128, n0), dim=1)
+    d1 = torch.nn.functional.normalize(torch.randn(1, 128, n1), dim=1)
+    for block in (1, 16, 1024):
+        c = nearest_neighbors(d0, d1, block=block)
+        sim = torch.einsum("bdn,bdm->bnm", d0, d1)
+        assert torch.equal(c.matches0, sim.argmax(-1))
+        assert torch.equal(c.mutual, torch.gather(sim.argmax(1), 1, c.matches0) == torch.arange(n0)[None])
+        assert torch.isinf(c.sq_dist0[..., 1]).all() == (n1 == 1)
+        assert torch.isinf(c.sq_dist1[..., 1]).all() == (n0 == 1)
+        if n0 > 1 and n1 > 1:
+            assert_same_as_full_matrix(c, d0, d1)
+
+
+def duplicates_case():
+    """Image 1 holds the same descriptor at 5 and 300 (and 299 is the nearest of row 2 alone); image 0 holds the
+    same descriptor at 1, 3 and 20 (one 16-row chunk, and another block at ``block`` 16), whose nearest neighbour
+    is the pair 5 / 300."""
+    torch.manual_seed(3)
+    d0 = torch.nn.functional.normalize(torch.randn(1, 128, 40), dim=1)
+    d1 = torch.nn.functional.normalize(torch.randn(1, 128, 400), dim=1)
+    d1[..., 300] = d1[..., 5] = torch.nn.functional.normalize(d0[..., 1] + 0.2 * torch.randn(1, 128), dim=1)
+    d0[..., 3] = d0[..., 20] = d0[..., 1]
+    d1[..., 299] = d0[..., 2]
+    return d0, d1
+
+
+def test_ties_go_to_the_lowest_index():
+    """``topk`` orders ties as it likes (torch 2.13 on CPU gave [3000, 10] for a row with its maximum at 10 and 3000); the
+    kernel picks the lowest index both ways, and a ratio test below 1 rejects every tied best, as in hloc."""
+    d0, d1 = duplicates_case()
+    for block in (1, 16, 1024):
+        c = nearest_neighbors(d0, d1, block=block)
+        assert c.matches0[0, [1, 3, 20]].tolist() == [5, 5, 5], "the lower of the tied columns"
+        assert c.mutual[0, [1, 3, 20]].tolist() == [True, False, False], "column 5's tie goes to the lowest row"
+        assert float(c.ratio0[0, 1]) == 1.0 and float(c.ratio1[0, 1]) == 1.0, "a tie is its own second best"
+        assert float(c.ratio0[0, 3]) == 1.0
+        assert int(c.matches0[0, 2]) == 299 and bool(c.mutual[0, 2])
+        kept = candidate_mask(c, 0.8, None, mutual_check=True)
+        assert not bool(kept[0, 1]) and not bool(kept[0, 3])
+        assert torch.equal(torch.where(kept, c.matches0, -1), hloc_matches(d0, d1, 0.8))
+        sim, rows, cols = full_matrix(d0, d1)
+        torch.testing.assert_close(c.sq_dist0, 2 * (1 - rows.values), rtol=1e-5, atol=1e-6)
