@@ -166,8 +166,9 @@ def duplicates_case():
 
 
 def test_ties_go_to_the_lowest_index():
-    """``topk`` orders ties as it likes (torch 2.13 on CPU gave [3000, 10] for a row with its maximum at 10 and 3000); the
-    kernel picks the lowest index both ways, and a ratio test below 1 rejects every tied best, as in hloc."""
+    """``topk`` orders ties as it likes (torch 2.13 on CPU gave [3000, 10] for a row with its maximum at 10 and
+    3000); the kernel picks the lowest index both ways, and a ratio test below 1 rejects every tied best, as in
+    hloc."""
     d0, d1 = duplicates_case()
     for block in (1, 16, 1024):
         c = nearest_neighbors(d0, d1, block=block)
