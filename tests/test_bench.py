@@ -1,6 +1,7 @@
 """The benchmark runs end to end on tiny sizes, and the batched match stage stores what one pair at a time does."""
 import importlib.util
 import json
+import sys
 
 import h5py
 import numpy as np
@@ -123,3 +124,40 @@ def test_scale_bench_compares_local_and_ray_and_plans_aachen(tmp_path):
     hours = result["plan"]["hours_1_worker"]
     assert hours["extract"] > 0 and hours["match (nearest_neighbor)"] > 0
     assert "Aachen v1.1" in (tmp_path / "scale.md").read_text()
+
+
+def stand_in_checkout(root):
+    """A folder laid out as an hloc checkout whose ``NearestNeighbor`` is the project's own matcher (not hloc's
+    code: the peer benchmark only needs the layout and the class)."""
+    matchers_dir = root / "hloc" / "matchers"
+    matchers_dir.mkdir(parents=True)
+    (root / "hloc" / "__init__.py").write_text("")
+    (matchers_dir / "__init__.py").write_text("")
+    (matchers_dir / "nearest_neighbor.py").write_text("from matchers.nearest_neighbor import NearestNeighbor\n")
+    return root
+
+
+def test_peer_bench_times_every_kernel_and_checks_the_matches(tmp_path, monkeypatch):
+    from loc_pipeline.bench import peer
+    for name in [m for m in sys.modules if m.split(".")[0] == peer.PEER_PACKAGE]:
+        monkeypatch.delitem(sys.modules, name)
+    names = features(tmp_path / "features.h5", [(300, (640, 480)), (257, (640, 480)), (300, (800, 600))])
+    out = tmp_path / "out"
+    argv = ["--peer", "hloc", str(stand_in_checkout(tmp_path / "checkout")), "--features",
+            str(tmp_path / "features.h5"), "--repeats", "1", "--out", str(out)]
+    assert peer.main(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["peer.json", "peer.md"]
+    result = json.loads((out / "peer.json").read_text())["result"]
+    assert result["pairs"] == len(names) * (len(names) - 1) // 2 == 3
+    assert result["identical_pairs"] == {"matcher": 3, "kernel": 3}
+    assert set(result["ms_median"]) == {"gemm", "hloc", "matcher", "kernel"}
+    assert "| kernel |" in (out / "peer.md").read_text()
+    for name in [m for m in sys.modules if m.split(".")[0] == peer.PEER_PACKAGE]:
+        monkeypatch.delitem(sys.modules, name)
+
+
+def test_peer_bench_names_a_folder_without_hloc(tmp_path, capsys):
+    from loc_pipeline.bench import peer
+    assert peer.main(["--peer", "hloc", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
+    assert "hloc/matchers/nearest_neighbor.py not found" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
