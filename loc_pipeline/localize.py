@@ -255,7 +255,7 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
             if len(splits) > 1:
                 tables.append(evaluate.format_table(ev["summary"], thr, split.name))
     manifest = {"dataset": dataset, "config": conf, "versions": versions(), "timings_s": timings,
-                "peak_rss_mib": memory,
+                "peak_rss_mib": memory, "threads": match.thread_settings(),
                 "config_hash": config_hash(conf),
                 "command": " ".join(sys.argv)}
     if len(splits) == 1:

@@ -2,15 +2,16 @@
 
 Key ``names_to_pair(name0, name1)`` (``/`` separator, nested groups); ``matches0`` (N0,) int32 with -1 for
 unmatched and ``matching_scores0`` (N0,) float32. Readers also accept hloc's legacy ``_`` keys. Resumes by
-skipping pairs already stored (in either order). ``batch_size > 1`` stacks pairs of equal input shapes into
-one forward, reading the next batch and writing the last one in background threads; the stored matches are
-the same as one pair at a time.
+skipping pairs already stored (in either order). The next pairs' features are read and the last ones' matches
+written in background threads while the matcher runs (``thread_settings``). ``batch_size > 1`` stacks pairs of
+equal input shapes into one forward; the stored matches are the same as one pair at a time.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import os
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -176,34 +177,36 @@ def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overw
     return Path(matches_path)
 
 
+READ_THREADS = WRITE_THREADS = 1
+"""Threads around the matcher: one reads the next pairs' features while it runs, one writes the last results."""
+
+
+def thread_settings() -> dict:
+    """The threads the match stage runs on, as a manifest records them: torch's intra-op and inter-op threads (set
+    with ``torch.set_num_threads``, or OMP_NUM_THREADS), the reader and writer thread, and OpenMP's wait policy
+    (``PASSIVE`` keeps idle OpenMP threads from spinning on a machine shared with other work)."""
+    return {"torch_intra_op": torch.get_num_threads(), "torch_inter_op": torch.get_num_interop_threads(),
+            "read": READ_THREADS, "write": WRITE_THREADS,
+            **{k.lower(): os.environ.get(k) for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}}
+
+
 def match_into(writer: H5Writer, model, todo: list[tuple[str, str]], cache: FeatureCache, intrinsics: dict | None,
                device: str, batch_size: int, name: str, progress: bool = True) -> int:
-    """Matches of each pair of ``todo`` added to ``writer``; returns the number of matches."""
-    if batch_size > 1:
-        return _match_batched(model, todo, cache, writer, intrinsics, device, batch_size, name, progress)
-    n_matches = 0
-    estimate = RateEstimate(f"match ({name})", len(todo), "pairs") if progress else None
-    for a, b in tqdm(todo, desc=f"match ({name})", unit="pair", disable=not todo or not progress):
-        if estimate:
-            estimate.tick()
-        K0 = intrinsics.get(a) if intrinsics else None
-        K1 = intrinsics.get(b) if intrinsics else None
-        data = pair_inputs(cache(a), cache(b), K0, K1)
-        data = {k: (v.to(device) if not k.startswith("image") else v) for k, v in data.items()}
-        with torch.no_grad():
-            pred = model(data)
-        m0 = pred["matches0"][0].cpu().numpy().astype(np.int32)
-        s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
-        n_matches += int((m0 > -1).sum())
-        writer.add(names_to_pair(a, b), {"matches0": m0, "matching_scores0": s0})
-        faults.checkpoint("match", writer.added)
-    return n_matches
+    """Matches of each pair of ``todo`` added to ``writer``; returns the number of matches.
+
+    One pair at a time keeps the pairs' order; ``batch_size`` > 1 groups them by input shapes. Either way a reader
+    thread loads the next forward's features (pairs sharing an image reuse them from ``cache``) and a writer
+    thread stores the last one's matches while the matcher runs.
+    """
+    batches = batch_pairs(todo, cache, intrinsics, batch_size) if batch_size > 1 else [[p] for p in todo]
+    label = f"match ({name})" if batch_size == 1 else f"match ({name}, batch {batch_size})"
+    return _match_pipelined(model, batches, cache, writer, intrinsics, device, name, label, progress)
 
 
-def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writer: H5Writer,
-                   intrinsics: dict | None, device: str, batch_size: int, name: str, progress: bool = True) -> int:
-    """The batched loop of ``main``: one reader and one writer thread around the forward; returns #matches."""
-    batches = batch_pairs(todo, cache, intrinsics, batch_size)
+def _match_pipelined(model, batches: list[list[tuple[str, str]]], cache: FeatureCache, writer: H5Writer,
+                     intrinsics: dict | None, device: str, name: str, label: str, progress: bool = True) -> int:
+    """The loop of ``match_into``: one reader and one writer thread around the forward; returns #matches."""
+    total = sum(len(batch) for batch in batches)
 
     def load(batch):
         items = [pair_inputs(cache(a), cache(b), *((intrinsics.get(a), intrinsics.get(b)) if intrinsics
@@ -218,10 +221,10 @@ def _match_batched(model, todo: list[tuple[str, str]], cache: FeatureCache, writ
 
     n_matches = 0
     written = None
-    estimate = RateEstimate(f"match ({name})", len(todo), "pairs") if progress else None
-    with ThreadPoolExecutor(1, "match-read") as reader, ThreadPoolExecutor(1, "match-write") as writing, \
-            tqdm(total=len(todo), desc=f"match ({name}, batch {batch_size})", unit="pair",
-                 disable=not todo or not progress) as bar:
+    estimate = RateEstimate(f"match ({name})", total, "pairs") if progress else None
+    with ThreadPoolExecutor(READ_THREADS, "match-read") as reader, \
+            ThreadPoolExecutor(WRITE_THREADS, "match-write") as writing, \
+            tqdm(total=total, desc=label, unit="pair", disable=not total or not progress) as bar:
         loading = reader.submit(load, batches[0]) if batches else None
         for i, batch in enumerate(batches):
             data = loading.result()

@@ -161,3 +161,25 @@ def test_peer_bench_names_a_folder_without_hloc(tmp_path, capsys):
     assert peer.main(["--peer", "hloc", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
     assert "hloc/matchers/nearest_neighbor.py not found" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_one_pair_at_a_time_reads_in_a_thread_and_each_image_once(tmp_path, monkeypatch):
+    import threading
+    names = features(tmp_path / "features.h5", [(64, (640, 480))] * 4)
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    reads = []
+    real = match.FeatureCache.__call__
+
+    def counting(self, name):
+        if name not in self.cache:
+            reads.append((name, threading.current_thread().name))
+        return real(self, name)
+
+    monkeypatch.setattr(match.FeatureCache, "__call__", counting)
+    out = match.main({"name": "nearest_neighbor"}, write_pairs(tmp_path / "pairs.txt", pairs),
+                     tmp_path / "features.h5", tmp_path / "matches.h5")
+    assert sorted(n for n, _ in reads) == sorted(names), "pairs sharing an image reuse its features"
+    assert all(t.startswith("match-read") for _, t in reads), reads
+    assert len(bench.read_matches(out)) == len(pairs)
+    settings = match.thread_settings()
+    assert settings["torch_intra_op"] == torch.get_num_threads() == 1 and settings["read"] == settings["write"] == 1
