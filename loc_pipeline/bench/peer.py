@@ -4,7 +4,8 @@ hloc's ``hloc.matchers.nearest_neighbor.NearestNeighbor`` is imported from the c
 copied here). Every pair of the images' RootSIFT features runs, interleaved in one process, through hloc's
 matcher, the project's ``nearest_neighbor`` matcher, the candidate kernel (:func:`matchers.candidates.
 nearest_neighbors` with :func:`~matchers.candidates.candidate_mask`) and the fp32 similarity GEMM alone (the floor),
-with the same ratio test and mutual check; the matches of every pair must be identical. Writes ``peer.json`` and
+with the same ratio test and mutual check; the matches of every pair must be identical. Wall times are reported
+with the process's CPU time, which a machine shared with other work inflates less. Writes ``peer.json`` and
 ``peer.md`` to ``--out`` (and the extracted features under it, unless ``--features`` is given).
 """
 from __future__ import annotations
@@ -93,6 +94,7 @@ def contenders(hloc_cls, ratio: float) -> dict:
 def measure(funcs: dict, descriptors: dict, repeats: int, log) -> dict:
     """Interleaved wall times (A, B, C, D, A, B, ...) of every contender on every pair, and the matches check."""
     times = {k: [] for k in funcs}
+    cpu = {k: [] for k in funcs}
     ratios = {k: [] for k in funcs if k != "hloc"}
     pairs = list(itertools.combinations(sorted(descriptors), 2))
     identical = {k: 0 for k in funcs if k not in ("hloc", "gemm")}
@@ -105,10 +107,11 @@ def measure(funcs: dict, descriptors: dict, repeats: int, log) -> dict:
             for _ in range(repeats):
                 round_times = {}
                 for k, f in funcs.items():
-                    t = time.perf_counter()
+                    t, c = time.perf_counter(), time.process_time()
                     f(d0, d1)
                     round_times[k] = time.perf_counter() - t
                     times[k].append(round_times[k])
+                    cpu[k].append(time.process_time() - c)
                 for k in ratios:
                     ratios[k].append(round_times[k] / round_times["hloc"])
             log(f"{a} {b}: " + ", ".join(f"{k} {1e3 * statistics.median(v[-repeats:]):.1f} ms" for k, v in
@@ -116,6 +119,7 @@ def measure(funcs: dict, descriptors: dict, repeats: int, log) -> dict:
     return {"pairs": len(pairs), "repeats": repeats,
             "ms_median": {k: 1e3 * statistics.median(v) for k, v in times.items()},
             "ms_min": {k: 1e3 * min(v) for k, v in times.items()},
+            "cpu_ms_median": {k: 1e3 * statistics.median(v) for k, v in cpu.items()},
             "x_hloc_median": {k: statistics.median(v) for k, v in ratios.items()},
             "x_gemm_median": {k: statistics.median(v) / statistics.median(times["gemm"]) for k, v in times.items()},
             "identical_pairs": identical}
@@ -132,12 +136,12 @@ def markdown(result: dict) -> str:
              f"- features: {result['features']}; {r['pairs']} pairs x {r['repeats']} interleaved repeats; ratio "
              f"{result['ratio']} + mutual check", "",
              "| contender | median ms/pair | min ms/pair | x hloc (median of per-round ratios) | x GEMM floor "
-             "| pairs with hloc's matches |", "|---|---|---|---|---|---|"]
+             "| CPU ms/pair (all threads) | pairs with hloc's matches |", "|---|---|---|---|---|---|---|"]
     for k in r["ms_median"]:
         same = f"{r['identical_pairs'][k]} / {r['pairs']}" if k in r["identical_pairs"] else "–"
         x = f"{r['x_hloc_median'][k]:.2f}" if k in r["x_hloc_median"] else "1"
         lines.append(f"| {k} | {r['ms_median'][k]:.1f} | {r['ms_min'][k]:.1f} | {x} | {r['x_gemm_median'][k]:.2f} "
-                     f"| {same} |")
+                     f"| {r['cpu_ms_median'][k]:.1f} | {same} |")
     return "\n".join(lines) + "\n"
 
 
