@@ -19,7 +19,7 @@ class LeCoT(PrunerMatcher):
       ``inlier_threshold`` (official 1e-4, ``GT_INLIER_THRESHOLD``). A wrong E discards every candidate of the pair.
     - ``logit``: the first block's refined logit over all N candidates above 0, independent of E.
     - ``residual_or_logit`` (default): either, so a pair with a wrong E keeps what the network trusts. Chosen on
-      the NN-ratio candidates on held-out KITTI-2 (``docs/results.md``, sixth session).
+      the NN-ratio candidates on held-out KITTI-2 (``docs/results.md``, ``--only kitti2-pose`` and ``kitti2-night``).
 
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
     """
