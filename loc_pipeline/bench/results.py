@@ -136,9 +136,7 @@ def sections() -> list[Section]:
             localize("VLAD top-10, re-ranked from the top 20", "synthetic-vlad10-rerank20", *VLAD10,
                      "--set", "retrieval.rerank_candidates=20"),
             localize("VLAD top-10, no re-ranking", "synthetic-vlad10-norerank", *VLAD10,
-                     "--set", "retrieval.rerank_candidates=0"),
-            localize("VLAD top-10 + dense RootSIFT VLAD, no re-ranking", "synthetic-vlad10-dense", *VLAD10,
-                     "--set", "retrieval.dense=true", "--set", "retrieval.rerank_candidates=0")),
+                     "--set", "retrieval.rerank_candidates=0")),
             tables.render_retrieval_rows, 15, column="pairs"),
         Section("vlad-strecha", "VLAD retrieval against exhaustive query pairs, Strecha", (
             localize("exhaustive", "strecha", *STRECHA),
