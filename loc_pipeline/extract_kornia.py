@@ -17,6 +17,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from matchers.base import ConfigError
+
 from . import extract
 
 BACKEND = "kornia"
@@ -26,7 +28,7 @@ def resolve_device(device: str | None = None) -> torch.device:
     if device in (None, "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if str(device).startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"extract_kornia: device '{device}' asked but no CUDA GPU is available (use cpu)")
+        raise ConfigError(f"extract_kornia: device '{device}' asked but no CUDA GPU is available (use cpu)")
     return torch.device(device)
 
 

@@ -17,6 +17,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from matchers.base import UserError
+
 from .runtime import faults
 from .formats.io import atomic_write_text, get_keypoints, get_matches, open_h5, parse_retrieval, write_poses
 
@@ -26,7 +28,7 @@ DEFAULT_CONF = {"ransac_max_error": 12.0, "covisibility_clustering": False, "see
                 "refine_focal_length": False, "min_inlier_ratio": 0.01, "max_num_trials": 10000}
 
 
-class LocalizationError(ValueError):
+class LocalizationError(UserError, ValueError):
     """Localization inputs that cannot work: no queries, or queries absent from the pairs."""
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import (__version__, config as config_mod, datasets, evaluate, extract, localization, match, pairs, reconstruct,
                retrieval, triangulate)
-from .runtime import executor, lock
+from .runtime import errors, executor, lock
 from .datasets.base import Split
 from .runtime.progress import PeakMemory
 from .formats.io import atomic_write_json, atomic_write_text, config_hash, read_poses, write_query_list
@@ -69,6 +69,21 @@ def check_device(device: str) -> None:
         if not torch.cuda.is_available():
             raise config_mod.ConfigError("config key 'device' is 'cuda' but no CUDA GPU is available "
                                          "(use --set device=cpu)")
+
+
+def check_weights(matcher: dict) -> None:
+    """Refuse a pruner whose weights file is absent before any stage runs, naming the option that sets it
+    (untrained weights only when asked for: ``--set matcher.weights=random``)."""
+    import matchers
+    from matchers.pruner import BUNDLED, MissingWeightsError, resolve_weights
+    if matcher["name"] not in BUNDLED:
+        return
+    path = resolve_weights(matcher["name"], {**matchers.get(matcher["name"]).default_conf, **matcher})
+    if path is not None and not path.exists():
+        raise MissingWeightsError(
+            f"--set matcher.weights: {matcher['name']} has no weights at {path}; pass --set matcher.weights=FILE (an "
+            "official model_best.pth or one from matchers.training.train), restore the bundled file, or pass "
+            "--set matcher.weights=random to run it untrained on purpose")
 
 
 def feature_tag(conf: dict) -> str:
@@ -205,6 +220,7 @@ def run(args: argparse.Namespace) -> dict:
     executor.apply_arguments(conf, args)
     dataset = args.dataset or conf.get("dataset") or "synthetic"
     check_device(conf["device"])
+    check_weights(conf["matcher"])
     out = Path(args.outputs or Path("outputs") / dataset / conf["matcher"]["name"])
     with lock.hold(out), executor.session(conf["executor"]):
         return run_locked(args, conf, dataset, out)
@@ -292,15 +308,7 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
-    try:
-        run(args)
-    except (FileNotFoundError, ValueError, KeyError, RuntimeError) as err:
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"error: {message}", file=sys.stderr)
-        if args.verbose:
-            raise
-        return 2
-    return 0
+    return errors.exit_status(lambda: run(args), args.verbose)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 import matchers
+from matchers.base import UserError
 
 from .runtime import executor as executor_mod, faults
 from .formats.h5store import H5Writer
@@ -30,11 +31,11 @@ from .formats.io import (FormatError, config_hash, list_h5_names, names_to_pair,
 logger = logging.getLogger("loc_pipeline")
 
 
-class PairsError(ValueError):
+class PairsError(UserError, ValueError):
     """A pairs file that cannot be matched: empty, or naming images absent from the features."""
 
 
-class WeightsMismatchError(RuntimeError):
+class WeightsMismatchError(UserError, RuntimeError):
     """A worker whose weights file is not the one the driver recorded in the matches file."""
 
 

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 import pycolmap
 
-from .formats.io import read_pairs, write_pairs
+from .formats.io import FormatError, read_pairs, write_pairs
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -61,7 +61,7 @@ def from_covisibility(output: Path, model: Path, num_matched: int) -> Path:
     """For each image of a model with 3D points, the ``num_matched`` images sharing most points (hloc)."""
     rec = pycolmap.Reconstruction(str(model))
     if rec.num_points3D() == 0:
-        raise ValueError(f"{model}: reference model has no 3D points; covisibility pairs need them "
+        raise FormatError(f"{model}: reference model has no 3D points; covisibility pairs need them "
                          "(use pairs method 'poses' or 'exhaustive')")
     pairs = []
     for image_id, image in rec.images.items():
@@ -91,7 +91,7 @@ def from_file(output: Path, source: Path, names: Sequence[str] | None = None, nu
     if known is not None:
         absent = sorted({n for p in pairs for n in p if n not in known})
         if absent:
-            raise ValueError(f"{source}: {len(absent)} image(s) not in the dataset, e.g. '{absent[0]}'")
+            raise FormatError(f"{source}: {len(absent)} image(s) not in the dataset, e.g. '{absent[0]}'")
     if num_matched:
         count: dict[str, int] = {}
         kept = []
@@ -101,11 +101,11 @@ def from_file(output: Path, source: Path, names: Sequence[str] | None = None, nu
                 kept.append((a, b))
         pairs = kept
     if not pairs:
-        raise ValueError(f"{source}: no pairs" + (" for these images" if names is not None else " (empty file?)"))
+        raise FormatError(f"{source}: no pairs" + (" for these images" if names is not None else " (empty file?)"))
     if names is not None:
         covered = {a for a, _ in pairs}
         missing = [n for n in names if n not in covered]
         if missing:
-            raise ValueError(f"{source}: {len(missing)} query(ies) have no pairs, e.g. '{missing[0]}'")
+            raise FormatError(f"{source}: {len(missing)} query(ies) have no pairs, e.g. '{missing[0]}'")
     logger.info("pairs: %d pairs read from %s -> %s", len(pairs), source, output)
     return write_pairs(output, pairs)

@@ -29,19 +29,25 @@ import cv2
 import numpy as np
 import pycolmap
 
+from matchers.base import UserError
+
 from . import config as config_mod, extract, match
-from .runtime import executor, faults, lock
+from .runtime import errors, executor, faults, lock
 from .formats.images import ImageError, list_images
-from .formats.io import (atomic_write_json, config_hash, get_keypoints, get_matches, read_pairs, read_query_list,
-                         unique_pairs, write_pairs)
+from .formats.io import (MissingFileError, atomic_write_json, config_hash, get_keypoints, get_matches, read_pairs,
+                         read_query_list, unique_pairs, write_pairs)
 
 logger = logging.getLogger("loc_pipeline")
 
 DEFAULT_MIN_REGISTERED = 0.8
 
 
-class ReconstructionError(RuntimeError):
+class ReconstructionError(UserError, RuntimeError):
     """The collection did not reconstruct into one model holding enough of its images."""
+
+
+class CameraError(UserError, ValueError):
+    """A ``--camera`` value or file that does not give a usable COLMAP camera."""
 
 
 @dataclass
@@ -59,15 +65,15 @@ class Camera:
             return Camera(self.model, list(self.params), width, height)
         sx, sy = width / self.width, height / self.height
         if abs(sx - sy) > 0.01 * sx:
-            raise ValueError(f"camera of {self.width}x{self.height} does not scale to {width}x{height} images "
-                             "(different aspect ratio)")
+            raise CameraError(f"camera of {self.width}x{self.height} does not scale to {width}x{height} images "
+                              "(different aspect ratio)")
         cam = pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=self.params)
         cam.rescale(width, height)
         return Camera(self.model, [float(v) for v in cam.params], width, height)
 
 
 def parse_camera(spec: str) -> Camera:
-    """``--camera``: a cameras.txt, a K.txt (3×3) or ``MODEL:p1,p2,...``; ValueError naming the problem."""
+    """``--camera``: a cameras.txt, a K.txt (3×3) or ``MODEL:p1,p2,...``; CameraError naming the problem."""
     path = Path(spec)
     if path.is_file():
         numbers_only = [line.split() for line in path.read_text().splitlines()
@@ -75,7 +81,7 @@ def parse_camera(spec: str) -> Camera:
         if numbers_only and all(_is_number(t) for row in numbers_only for t in row):
             values = np.array([float(t) for row in numbers_only for t in row])
             if values.size != 9:
-                raise ValueError(f"--camera {path}: a K file needs the 9 numbers of a 3×3 matrix, got {values.size}")
+                raise CameraError(f"--camera {path}: a K file needs the 9 numbers of a 3×3 matrix, got {values.size}")
             K = values.reshape(3, 3)
             return Camera("PINHOLE", [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
         for row in numbers_only:
@@ -83,11 +89,13 @@ def parse_camera(spec: str) -> Camera:
                 _, model, width, height, *params = row
                 _check_model(model, len(params), f"--camera {path}")
                 return Camera(model, [float(p) for p in params], int(width), int(height))
-        raise ValueError(f"--camera {path}: no camera line ('ID MODEL WIDTH HEIGHT params...') found")
+        raise CameraError(f"--camera {path}: no camera line ('ID MODEL WIDTH HEIGHT params...') found")
     model, sep, params = spec.partition(":")
     if not sep:
-        raise ValueError(f"--camera {spec!r}: not a file, and not 'MODEL:p1,p2,...' "
-                         "(e.g. SIMPLE_RADIAL:1000,600,450,0)")
+        raise CameraError(f"--camera {spec!r}: not a file, and not 'MODEL:p1,p2,...' "
+                          "(e.g. SIMPLE_RADIAL:1000,600,450,0)")
+    if not all(_is_number(p) for p in params.split(",") if p.strip()):
+        raise CameraError(f"--camera {spec!r}: the parameters must be numbers (e.g. SIMPLE_RADIAL:1000,600,450,0)")
     values = [float(p) for p in params.split(",") if p.strip()]
     _check_model(model, len(values), "--camera")
     return Camera(model, values)
@@ -105,9 +113,9 @@ def _check_model(model: str, num_params: int, where: str) -> None:
     try:
         expected = len(pycolmap.Camera.create_from_model_name(1, model, 1.0, 1, 1).params)
     except (ValueError, RuntimeError, TypeError):
-        raise ValueError(f"{where}: unknown camera model {model!r}") from None
+        raise CameraError(f"{where}: unknown camera model {model!r}") from None
     if expected != num_params:
-        raise ValueError(f"{where}: {model} takes {expected} parameters, got {num_params}")
+        raise CameraError(f"{where}: {model} takes {expected} parameters, got {num_params}")
 
 
 def image_size(path: Path) -> tuple[int, int]:
@@ -208,7 +216,7 @@ def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None
     """
     image_dir, outputs = Path(image_dir), Path(outputs)
     if not image_dir.is_dir():
-        raise FileNotFoundError(f"--images {image_dir}: not a folder")
+        raise MissingFileError(f"--images {image_dir}: not a folder")
     names = sorted(names) if names is not None else list_images(image_dir)
     if len(names) < 3:
         raise ReconstructionError(f"{image_dir}: {len(names)} image(s); a reconstruction needs at least 3")
@@ -342,24 +350,22 @@ def reference_from_photos(images: Path, queries: Path, work_dir: Path, config: d
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
-    try:
-        conf = config_mod.load(args.config, args.overrides, args.matcher)
-        executor.apply_arguments(conf, args)
-        camera = parse_camera(args.camera) if args.camera else None
-        with lock.hold(args.outputs), executor.session(conf["executor"]):
-            manifest = run(args.images, args.outputs, conf, camera, pairs_method=args.pairs, overlap=args.overlap,
-                           pairs_file=args.pairs_file, min_registered=args.min_registered,
-                           refine_intrinsics=args.refine_intrinsics, overwrite=args.overwrite)
-    except (FileNotFoundError, ValueError, KeyError, RuntimeError) as err:
-        print(f"error: {err.args[0] if isinstance(err, KeyError) and err.args else err}", file=sys.stderr)
-        if args.verbose:
-            raise
-        return 2
+    return errors.exit_status(lambda: run_cli(args), args.verbose)
+
+
+def run_cli(args: argparse.Namespace) -> None:
+    """The CLI's job: the map of ``--images`` in ``--outputs`` (held with ``lock.hold``), its summary printed."""
+    conf = config_mod.load(args.config, args.overrides, args.matcher)
+    executor.apply_arguments(conf, args)
+    camera = parse_camera(args.camera) if args.camera else None
+    with lock.hold(args.outputs), executor.session(conf["executor"]):
+        manifest = run(args.images, args.outputs, conf, camera, pairs_method=args.pairs, overlap=args.overlap,
+                       pairs_file=args.pairs_file, min_registered=args.min_registered,
+                       refine_intrinsics=args.refine_intrinsics, overwrite=args.overwrite)
     s = manifest["stats"]
     print(f"registered {s['registered']}/{s['images']} images, {s['points3D']} points, mean track length "
           f"{s['mean_track_length']:.2f}, mean reprojection error {s['mean_reprojection_error_px']:.2f} px\n"
           f"model: {manifest['sfm']}\nmanifest: {Path(args.outputs) / 'manifest.json'}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -38,6 +38,7 @@ import torch
 from tqdm import tqdm
 
 from matchers.nearest_neighbor import descriptor_similarity, find_nn, mutual_check
+from matchers.base import UserError
 
 from .formats.images import read_gray
 from .formats.h5store import H5Writer
@@ -52,7 +53,7 @@ DEFAULT_CONF = {"vocabulary_size": 64, "descriptors_per_image": 1000, "kmeans_it
                 "rerank_candidates": 30, "rerank_keypoints": 1024, "rerank_ratio": 0.8}
 
 
-class RetrievalError(ValueError):
+class RetrievalError(UserError, ValueError):
     """Retrieval that cannot run as configured (e.g. dense descriptors without the image folder)."""
 
 
@@ -90,8 +91,8 @@ def nearest_word(x: torch.Tensor, centres: torch.Tensor, block: int = 65536) -> 
 def kmeans(x: torch.Tensor, k: int, iterations: int, seed: int) -> torch.Tensor:
     """k-means++ seeding and Lloyd iterations on (N, D) rows; empty clusters are re-seeded from the farthest rows."""
     if len(x) < k:
-        raise ValueError(f"k-means: {len(x)} descriptors for a vocabulary of {k} words; lower "
-                         "retrieval.vocabulary_size or add database images")
+        raise RetrievalError(f"k-means: {len(x)} descriptors for a vocabulary of {k} words; lower "
+                             "retrieval.vocabulary_size or add database images")
     g = torch.Generator().manual_seed(seed)
     centres = [x[torch.randint(len(x), (1,), generator=g)].squeeze(0)]
     d2 = ((x - centres[0]) ** 2).sum(1)

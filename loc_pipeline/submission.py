@@ -16,10 +16,16 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from matchers.base import UserError
+
 from .datasets.base import Split
-from .formats.io import atomic_write_text, parse_retrieval, pose_to_line, read_poses
+from .formats.io import MissingFileError, atomic_write_text, parse_retrieval, pose_to_line, read_poses
 
 FALLBACKS = ("identity", "retrieval")
+
+
+class SubmissionError(UserError, ValueError):
+    """A split or results file that cannot give a complete benchmark submission."""
 
 
 def _fallback_poses(split: Split, names: list[str], fallback: str, pairs: Path | None) -> dict[str, pycolmap.Rigid3d]:
@@ -50,14 +56,14 @@ def write_submission(path: Path, split: Split, results: Path, fallback: str = "i
         raise ValueError(f"write_submission: fallback must be one of {', '.join(FALLBACKS)}, got {fallback!r}")
     names = [q for q, _ in split.queries]
     if not names:
-        raise ValueError(f"write_submission: split '{split.name}' has no queries")
+        raise SubmissionError(f"write_submission: split '{split.name}' has no queries")
     basenames = [n.split("/")[-1] for n in names]
     if len(set(basenames)) != len(basenames):
         dup = next(b for b in basenames if basenames.count(b) > 1)
-        raise ValueError(f"write_submission: two queries of '{split.name}' share the basename {dup}")
+        raise SubmissionError(f"write_submission: two queries of '{split.name}' share the basename {dup}")
     results = Path(results)
     if not results.exists():
-        raise FileNotFoundError(f"{results}: results file not found")
+        raise MissingFileError(f"{results}: results file not found")
     poses = read_poses(results)
     by_base = {k.split("/")[-1]: v for k, v in poses.items()}
     found = {n: poses.get(n, by_base.get(b)) for n, b in zip(names, basenames)}
@@ -66,7 +72,7 @@ def write_submission(path: Path, split: Split, results: Path, fallback: str = "i
     for n in names:
         q = np.asarray(found[n].rotation.quat)
         if not np.all(np.isfinite(q)) or not np.all(np.isfinite(found[n].translation)):
-            raise ValueError(f"{results}: non-finite pose for {n}")
+            raise SubmissionError(f"{results}: non-finite pose for {n}")
     path = Path(path)
     atomic_write_text(path, "".join(pose_to_line(b, found[n]) for n, b in zip(names, basenames)))
     return {"num_queries": len(names), "num_localized": len(names) - len(failed), "num_fallback": len(failed),

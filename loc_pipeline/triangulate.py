@@ -15,6 +15,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from matchers.base import UserError
+
 from .runtime import faults
 from .formats.io import get_keypoints, get_matches, read_pairs, unique_pairs
 
@@ -23,7 +25,7 @@ logger = logging.getLogger("loc_pipeline")
 DEFAULT_CONF = {"max_epipolar_error": 4.0, "min_inliers": 15, "min_match_score": None}
 
 
-class TriangulationError(RuntimeError):
+class TriangulationError(UserError, RuntimeError):
     """The reference model could not be triangulated (no images, no verified pairs, no points)."""
 
 

@@ -14,7 +14,22 @@ import torch
 from torch import nn
 
 
-class ConfigError(ValueError):
+USER_ERROR_EXIT = 2
+"""The exit status of a CLI stopped by a :class:`UserError`."""
+
+
+class UserError(Exception):
+    """An error the user can cause or fix, not a bug; the base of every such error class of both packages.
+
+    It is bad input (a config key, a file, an option), a missing resource (weights, a dataset) or a machine
+    that cannot do the job (a full disk, a busy output folder, no GPU), and its message names the file, key or
+    option and says what to do. The CLIs print it as one ``error:`` line and exit with ``USER_ERROR_EXIT``;
+    any other exception is a bug and ends them with its traceback. A project error class subclasses
+    ``UserError`` and the builtin class its callers catch: ``class ConfigError(UserError, ValueError)``.
+    """
+
+
+class ConfigError(UserError, ValueError):
     """A configuration key that does not exist, has the wrong type or an out-of-range value."""
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import BaseModel
+from .base import BaseModel, ConfigError
 
 
 def find_nn(sim: torch.Tensor, ratio_threshold: float | None, distance_threshold: float | None):
@@ -47,7 +47,7 @@ class NearestNeighbor(BaseModel):
         for key in ("ratio_threshold", "distance_threshold"):
             value = conf[key]
             if value is not None and not (isinstance(value, (int, float)) and 0 < value <= 2):
-                raise ValueError(f"nearest_neighbor.{key} must be null or in (0, 2], got {value!r}")
+                raise ConfigError(f"nearest_neighbor.{key} must be null or in (0, 2], got {value!r}")
 
     def _forward(self, data):
         d0, d1 = data["descriptors0"], data["descriptors1"]

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from .base import BaseModel, ConfigError
+from .base import BaseModel, ConfigError, UserError
 from .nearest_neighbor import descriptor_similarity
 from .nets.geometry import normalize_keypoints, pseudo_intrinsics
 
@@ -90,7 +90,7 @@ PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_inpu
 """The candidate settings of the pruners' papers (every 1-NN match), as opposed to the localization default."""
 
 
-class MissingWeightsError(FileNotFoundError):
+class MissingWeightsError(UserError, FileNotFoundError):
     """A pruner asked to run without weights; it never runs silently on random ones."""
 
 

@@ -8,8 +8,10 @@ from pathlib import Path
 import cv2
 import torch
 
+from matchers.base import UserError
 
-class DeviceError(RuntimeError):
+
+class DeviceError(UserError, RuntimeError):
     """The requested device is not usable here."""
 
 

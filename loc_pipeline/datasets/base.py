@@ -8,11 +8,13 @@ from typing import Sequence
 import numpy as np
 import pycolmap
 
+from matchers.base import UserError
+
 AACHEN_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 PAPER_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (1.0, 10.0))
 
 
-class DatasetError(FileNotFoundError):
+class DatasetError(UserError, FileNotFoundError):
     """A dataset folder that is missing or incomplete; the message says what to download and where."""
 
 

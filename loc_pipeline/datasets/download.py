@@ -22,13 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+from matchers.base import UserError
+
 logger = logging.getLogger("loc_pipeline")
 
 CHUNK = 1 << 20
 RETRY_WAIT_S = 2.0
 
 
-class DownloadError(RuntimeError):
+class DownloadError(UserError, RuntimeError):
     """A download that failed or a file that does not match its manifest; the message says which and why."""
 
 

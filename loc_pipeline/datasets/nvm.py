@@ -15,7 +15,7 @@ from typing import Iterator, Sequence
 import numpy as np
 import pycolmap
 
-from ..formats.io import FormatError, read_query_list
+from ..formats.io import FormatError, MissingFileError, read_query_list
 from .base import DatasetError
 
 logger = logging.getLogger("loc_pipeline")
@@ -139,7 +139,7 @@ def read_nvm(path: Path, with_points: bool = True) -> list[NVMModel]:
     """Every model of an NVM_V3 (or NVM_V3_R9T) file; ``with_points=False`` skips parsing the points."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: NVM file not found")
+        raise MissingFileError(f"{path}: NVM file not found")
     lines = _lines(path)
     first = next(lines, None)
     if first is None or not first[1].startswith("NVM_V3"):
@@ -331,7 +331,7 @@ def read_bundler(out_path: Path, list_path: Path) -> tuple[list[BundlerCamera], 
     out_path, list_path = Path(out_path), Path(list_path)
     for p in (out_path, list_path):
         if not p.exists():
-            raise FileNotFoundError(f"{p}: Bundler file not found")
+            raise MissingFileError(f"{p}: Bundler file not found")
     names = [line.split()[0] for line in list_path.read_text().splitlines() if line.strip()]
     lines = [line for line in out_path.read_text().splitlines() if line.strip() and not line.startswith("#")]
     try:

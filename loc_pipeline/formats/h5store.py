@@ -7,6 +7,11 @@ Items (an image's features, a pair's matches) are buffered and written in small 
 moment loses at most the unwritten buffer and never leaves a corrupt file. ``finalize`` merges the parts
 (and any items already in ``OUT.h5``) into a new file that replaces ``OUT.h5`` atomically. A rerun reads
 which items the final file and the parts already hold and skips them.
+
+HDF5 never sees a failed write: it writes through :class:`SpillFile`, which keeps the bytes of a failed write
+(a full disk) and of every later one in memory, so the library closes the file cleanly (HDF5 left with a
+failed write crashes the process at exit). The writer then removes the half-written file and raises
+:class:`~loc_pipeline.formats.io.DiskFullError` naming it; the parts already renamed stay, so a rerun resumes.
 """
 from __future__ import annotations
 
@@ -14,13 +19,15 @@ import json
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import h5py
 import numpy as np
 
-from .io import FormatError, check_provenance, config_hash, list_h5_names, open_h5
-
+from .io import (DISK_FULL_ERRNOS, FormatError, check_provenance, config_hash, disk_full_error, list_h5_names,
+                 open_h5, reporting_full_disk)
 
 class H5Writer:
     """Resumable writer for one h5 output made with one ``config`` (stored as provenance attributes)."""
@@ -77,24 +84,24 @@ class H5Writer:
         self._last_flush = time.monotonic()
         if not self._buffer:
             return
-        self.parts_dir.mkdir(parents=True, exist_ok=True)
+        with reporting_full_disk(self.parts_dir / "part.h5"):
+            self.parts_dir.mkdir(parents=True, exist_ok=True)
         index = len(self._parts())
         final = self.parts_dir / f"part-{self.part_prefix}{index:06d}.h5"
         while final.exists():
             index += 1
             final = self.parts_dir / f"part-{self.part_prefix}{index:06d}.h5"
-        tmp = final.with_suffix(".h5.partial")
-        with h5py.File(tmp, "w", libver="latest") as f:
+        with h5_output(final.with_suffix(".h5.partial"), "w", final) as (f, sink):
             self._write_attrs(f)
             f.attrs["names"] = json.dumps([name for name, _, _ in self._buffer])
             for name, datasets, attrs in self._buffer:
+                if sink.error is not None:
+                    break
                 group = f.require_group(name)
                 for key, value in datasets.items():
                     dset = group.create_dataset(key, data=value)
                     for attr_key, attr_value in attrs.get(key, {}).items():
                         dset.attrs[attr_key] = attr_value
-        _fsync(tmp)
-        os.replace(tmp, final)
         self._buffer.clear()
 
     def _write_attrs(self, f: h5py.File) -> None:
@@ -112,28 +119,127 @@ class H5Writer:
         if not parts and self.path.exists():
             return self.path
         tmp = self.path.with_name(self.path.name + ".partial")
-        if self.path.exists():
-            shutil.copyfile(self.path, tmp)
-        else:
-            tmp.unlink(missing_ok=True)
-        with h5py.File(tmp, "a", libver="latest") as dst:
+        resume = self.path.exists()
+        with reporting_full_disk(self.path):
+            try:
+                if resume:
+                    shutil.copyfile(self.path, tmp)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+        with h5_output(tmp, "a" if resume else "w", self.path) as (dst, sink):
             self._write_attrs(dst)
             for part in parts:
+                if sink.error is not None:
+                    break
                 with h5py.File(part, "r") as src:
                     for name in json.loads(src.attrs["names"]):
                         if name in dst:
                             del dst[name]
                         parent, _, leaf = name.rpartition("/")
                         src.copy(src[name], dst.require_group(parent) if parent else dst, name=leaf)
-        _fsync(tmp)
-        os.replace(tmp, self.path)
         shutil.rmtree(self.parts_dir, ignore_errors=True)
         return self.path
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
+class SpillFile:
+    """A file for h5py's ``fileobj`` driver (seek, tell, read, write, truncate, flush) whose writes never fail.
+
+    Writes go to the descriptor ``fd`` until one fails; from then on its bytes and those of every later write
+    are kept in memory (reads see them) and ``error`` holds the failure. The caller stops adding data once
+    ``error`` is set, so what stays in memory is at most the item being written and HDF5's closing metadata.
+    """
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        self.pos = 0
+        self.error: OSError | None = None
+        self._spilled: list[tuple[int, bytes]] = []
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        base = {os.SEEK_SET: 0, os.SEEK_CUR: self.pos}.get(whence)
+        self.pos = (self._end() if base is None else base) + offset
+        return self.pos
+
+    def tell(self) -> int:
+        return self.pos
+
+    def _end(self) -> int:
+        return max([os.fstat(self.fd).st_size] + [start + len(data) for start, data in self._spilled])
+
+    def readinto(self, buffer) -> int:
+        view = memoryview(buffer).cast("B")
+        data = os.pread(self.fd, len(view), self.pos)
+        view[:len(data)] = data
+        view[len(data):] = bytes(len(view) - len(data))
+        end = self.pos + len(data)
+        for start, chunk in self._spilled:
+            lo, hi = max(start, self.pos), min(start + len(chunk), self.pos + len(view))
+            if lo < hi:
+                view[lo - self.pos:hi - self.pos] = chunk[lo - start:hi - start]
+                end = max(end, hi)
+        n = end - self.pos
+        self.pos = end
+        return n
+
+    def read(self, size: int = -1) -> bytes:
+        buffer = bytearray(max(self._end() - self.pos, 0) if size is None or size < 0 else size)
+        return bytes(buffer[:self.readinto(buffer)])
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        done = 0
+        if self.error is None:
+            try:
+                while done < len(view):
+                    done += os.pwrite(self.fd, view[done:], self.pos + done)
+            except OSError as err:
+                self.error = err
+        if done < len(view):
+            self._spilled.append((self.pos + done, bytes(view[done:])))
+        self.pos += len(view)
+        return len(view)
+
+    def truncate(self, size: int | None = None) -> int:
+        size = self.pos if size is None else size
+        if self.error is None:
+            try:
+                os.ftruncate(self.fd, size)
+            except OSError as err:
+                self.error = err
+        return size
+
+    def flush(self) -> None:
+        """Nothing to do: every write is already a ``pwrite``; ``h5_output`` syncs the file at the end."""
+
+
+@contextmanager
+def h5_output(tmp: Path, mode: str, final: Path) -> Iterator[tuple[h5py.File, SpillFile]]:
+    """An h5 file opened at ``tmp`` (``mode`` 'w' or 'a') through a :class:`SpillFile`; when the block ends it
+    is closed, synced and renamed to ``final``. After a failed write the temporary file is removed and a
+    DiskFullError naming ``final`` is raised (the OSError itself when it was not a full disk)."""
+    flags = os.O_RDWR | os.O_CREAT | (os.O_TRUNC if mode == "w" else 0)
+    with reporting_full_disk(final):
+        fd = os.open(tmp, flags, 0o644)
+    sink = SpillFile(fd)
     try:
-        os.fsync(fd)
-    finally:
+        with h5py.File(sink, mode, libver="latest") as f:
+            yield f, sink
+        if sink.error is None:
+            try:
+                os.fsync(fd)
+            except OSError as err:
+                sink.error = err
+    except BaseException:
         os.close(fd)
+        tmp.unlink(missing_ok=True)
+        raise
+    written = os.fstat(fd).st_size
+    os.close(fd)
+    if sink.error is not None:
+        tmp.unlink(missing_ok=True)
+        if sink.error.errno in DISK_FULL_ERRNOS:
+            raise disk_full_error(final, sink.error, written) from sink.error
+        raise sink.error
+    with reporting_full_disk(final):
+        os.replace(tmp, final)

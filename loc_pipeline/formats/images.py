@@ -6,10 +6,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from matchers.base import UserError
+
 IMAGE_GLOBS = ("*.jpg", "*.jpeg", "*.png", "*.JPG", "*.JPEG", "*.PNG")
 
 
-class ImageError(ValueError):
+class ImageError(UserError, ValueError):
     """An image that cannot be read (missing, zero bytes, truncated, not an image)."""
 
 

@@ -1,23 +1,83 @@
 """hloc's file formats: features/matches h5 layouts, pairs, query lists with intrinsics, pose results.
 
 Every reader names the file (and line or key) it fails on; every writer is atomic (temporary file + rename),
-so a crash never leaves a half-written text file behind.
+so a crash never leaves a half-written text file behind, and a full disk raises :class:`DiskFullError`
+naming the file, with the temporary file removed.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import h5py
 import numpy as np
 import pycolmap
 
+from matchers.base import UserError
 
-class FormatError(ValueError):
+
+class FormatError(UserError, ValueError):
     """A file that does not hold what its format promises; the message names the file and the place."""
+
+
+class MissingFileError(UserError, FileNotFoundError):
+    """An input file that does not exist; the message names it."""
+
+
+class MissingItemError(UserError, KeyError):
+    """An image or pair that a features or matches file does not hold; the message names both."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+class DiskFullError(UserError, OSError):
+    """No space left (or the quota used up) where an output is written. What was finished stays on disk and
+    the half-written file is removed, so rerunning the same command once there is space resumes."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+def disk_full_error(path: Path | None, err: OSError, written: int | None = None) -> DiskFullError:
+    """A one-line DiskFullError naming ``path`` (None: unknown), how much of it was ``written``, the free space
+    of its folder and that a rerun resumes."""
+    what = f" writing {path}" if path else ""
+    if written is not None:
+        what += f" (after {written / 2 ** 20:.1f} MiB of it)"
+    try:
+        free = f"; {Path(path).parent} has {shutil.disk_usage(Path(path).parent).free / 2 ** 20:.1f} MiB free" \
+            if path else ""
+    except OSError:
+        free = ""
+    full = DiskFullError(f"no space left on the device{what} ({err.strerror or err}{free}); free some space or "
+                         "pass another --outputs, then rerun the same command: it resumes from the files already "
+                         "finished")
+    full.errno = err.errno
+    full.filename = str(path) if path else None
+    return full
+
+
+@contextmanager
+def reporting_full_disk(path: Path) -> Iterator[None]:
+    """Turn an ENOSPC/EDQUOT ``OSError`` raised in the block into a DiskFullError naming ``path``."""
+    try:
+        yield
+    except DiskFullError:
+        raise
+    except OSError as err:
+        if err.errno in DISK_FULL_ERRNOS:
+            raise disk_full_error(path, err) from err
+        raise
 
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
@@ -33,17 +93,18 @@ def names_to_pair_old(name0: str, name1: str) -> str:
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder and an atomic rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with reporting_full_disk(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
 
 def atomic_write_json(path: Path, data) -> None:
@@ -55,7 +116,7 @@ def open_h5(path: Path, mode: str = "r") -> h5py.File:
     """Open an h5 file, turning h5py's cryptic errors on missing or truncated files into FormatError."""
     path = Path(path)
     if mode == "r" and not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
+        raise MissingFileError(f"{path}: no such file")
     try:
         return h5py.File(path, mode, libver="latest")
     except OSError as err:
@@ -96,7 +157,8 @@ def read_features(path: Path, name: str, keys: Sequence[str] | None = None) -> d
     """All datasets (or ``keys``) of image ``name`` in a features file."""
     with open_h5(path) as f:
         if name not in f:
-            raise KeyError(f"{path}: no features for image '{name}' (names are paths relative to the image folder)")
+            raise MissingItemError(f"{path}: no features for image '{name}' (names are paths relative to the image "
+                                   "folder)")
         group = f[name]
         keys = list(group.keys()) if keys is None else keys
         return {k: group[k][()] for k in keys}
@@ -113,7 +175,8 @@ def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
                          (names_to_pair_old(name0, name1), False), (names_to_pair_old(name1, name0), True)):
         if key in hfile and isinstance(hfile[key], h5py.Group) and "matches0" in hfile[key]:
             return key, reverse
-    raise KeyError(f"{hfile.filename}: no matches for pair ({name0}, {name1}); was it matched with another pairs file?")
+    raise MissingItemError(f"{hfile.filename}: no matches for pair ({name0}, {name1}); was it matched with another "
+                           "pairs file?")
 
 
 def get_matches(source: Path | h5py.File, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
@@ -170,7 +233,7 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
     """Pairs file: one ``name0 name1`` per line (hloc); blank lines and ``#`` comments skipped."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: pairs file not found")
+        raise MissingFileError(f"{path}: pairs file not found")
     pairs = []
     for i, line in enumerate(path.read_text().splitlines(), 1):
         line = line.strip()
@@ -200,7 +263,7 @@ def read_query_list(path: Path, allow_empty: bool = False) -> list[tuple[str, py
     """Query list with intrinsics: ``name MODEL WIDTH HEIGHT params...`` per line (Aachen, hloc)."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: query list not found")
+        raise MissingFileError(f"{path}: query list not found")
     queries = []
     for i, line in enumerate(path.read_text().splitlines(), 1):
         line = line.strip()
@@ -254,7 +317,7 @@ def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
     """Read a results / ground-truth file in hloc's format, keyed by the name as written."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: poses file not found")
+        raise MissingFileError(f"{path}: poses file not found")
     poses = {}
     for i, line in enumerate(path.read_text().splitlines(), 1):
         line = line.strip()

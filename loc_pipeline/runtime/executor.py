@@ -24,6 +24,8 @@ from typing import Callable, Iterator, Sequence
 
 from tqdm import tqdm
 
+from matchers.base import UserError
+
 from ..formats.h5store import H5Writer
 
 logger = logging.getLogger("loc_pipeline")
@@ -44,7 +46,7 @@ DEFAULT_CONF = {
 CUDA) and runs torch on ``threads`` threads (None: ``num_cpus``)."""
 
 
-class ExecutorError(RuntimeError):
+class ExecutorError(UserError, RuntimeError):
     """Ray asked for but not installed, or a cluster that cannot be reached."""
 
 

@@ -15,10 +15,12 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from matchers.base import UserError
+
 LOCK_NAME = ".lock"
 
 
-class FolderInUseError(RuntimeError):
+class FolderInUseError(UserError, RuntimeError):
     """Another live process holds the output folder."""
 
 

@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..base import UserError
+
 
 def _safe_numpy_globals() -> list[Any]:
     """Numpy types that old checkpoints pickle for scalars such as ``best_acc``."""
@@ -31,7 +33,7 @@ def _safe_numpy_globals() -> list[Any]:
     return found
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(UserError, ValueError):
     """A checkpoint's keys or shapes do not match the module."""
 
 
