@@ -35,7 +35,7 @@ from . import config as config_mod, extract, match
 from .runtime import errors, executor, faults, lock
 from .formats.images import ImageError, list_images
 from .formats.io import (MissingFileError, atomic_write_json, config_hash, get_keypoints, get_matches, read_pairs,
-                         read_query_list, unique_pairs, write_pairs)
+                         read_query_list, reporting_full_disk_in_pycolmap, unique_pairs, write_model, write_pairs)
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -247,10 +247,12 @@ def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None
         shutil.rmtree(partial, ignore_errors=True)
         (partial / "models").mkdir(parents=True)
         database = partial / "database.db"
-        image_ids = timed("database", build_database, database, image_dir, names, camera)
-        pairs = [p for p in unique_pairs(read_pairs(pairs_path)) if p[0] in image_ids and p[1] in image_ids]
-        num_matches = import_matches(database, image_ids, features, matches, pairs)
-        timed("verify", pycolmap.verify_matches, str(database), str(pairs_path), pycolmap.TwoViewGeometryOptions())
+        with reporting_full_disk_in_pycolmap(database):
+            image_ids = timed("database", build_database, database, image_dir, names, camera)
+            pairs = [p for p in unique_pairs(read_pairs(pairs_path)) if p[0] in image_ids and p[1] in image_ids]
+            num_matches = import_matches(database, image_ids, features, matches, pairs)
+            timed("verify", pycolmap.verify_matches, str(database), str(pairs_path),
+                  pycolmap.TwoViewGeometryOptions())
         faults.checkpoint("reconstruct", 0)
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = num_threads
@@ -263,7 +265,7 @@ def run(image_dir: Path, outputs: Path, conf: dict, camera: Camera | None = None
                        str(partial / "models"), options)
         rec = check_models(models, names, min_registered, partial)
         stats = {**model_stats(rec, len(names)), "models": len(models), "raw_matches": num_matches}
-        rec.write(str(partial))
+        write_model(rec, partial)
         shutil.rmtree(partial / "models")
         if sfm.exists():
             shutil.rmtree(sfm)

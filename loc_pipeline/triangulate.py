@@ -18,7 +18,8 @@ from tqdm import tqdm
 from matchers.base import UserError
 
 from .runtime import faults
-from .formats.io import get_keypoints, get_matches, read_pairs, unique_pairs
+from .formats.io import (get_keypoints, get_matches, read_pairs, reporting_full_disk_in_pycolmap, unique_pairs,
+                         write_model)
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -117,12 +118,14 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path, pairs_path: Path
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     database = work / "database.db"
-    image_ids = create_database(reference, database)
+    with reporting_full_disk_in_pycolmap(database):
+        image_ids = create_database(reference, database)
     pairs = [p for p in unique_pairs(read_pairs(pairs_path))
              if p[0] in image_ids and p[1] in image_ids and not set(p) & set(skip_images)]
     if not pairs:
         raise TriangulationError(f"{pairs_path}: no pair of reference images to triangulate from")
-    stats = import_and_verify(reference, database, image_ids, pairs, features, matches, conf, skip_images)
+    with reporting_full_disk_in_pycolmap(database):
+        stats = import_and_verify(reference, database, image_ids, pairs, features, matches, conf, skip_images)
     if stats["verified"] == 0:
         raise TriangulationError(f"{matches}: no pair has {conf['min_inliers']} matches consistent with the "
                                  f"known poses (max {conf['max_epipolar_error']} px)")
@@ -132,7 +135,7 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path, pairs_path: Path
                                       clear_points=True, options=options, refine_intrinsics=False)
     if rec.num_points3D() == 0:
         raise TriangulationError(f"triangulation of {reference_model} produced no 3D points")
-    rec.write(str(work))
+    write_model(rec, work)
     if sfm_dir.exists():
         shutil.rmtree(sfm_dir)
     work.rename(sfm_dir)

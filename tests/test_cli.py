@@ -1,10 +1,16 @@
 """The main job end to end on a small embedded scene, resuming, and bad input refused by name."""
+import hashlib
 import json
+import os
 import shutil
+import subprocess
+import sys
 
+import h5py
 import pytest
 
-from loc_pipeline import localize
+from loc_pipeline import localize, reconstruct
+from loc_pipeline.formats.io import FormatError
 
 FAST = ["--set", "extract.max_keypoints=1024"]
 
@@ -43,15 +49,33 @@ def test_rerun_resumes_with_identical_results(nn_run, scene, capsys):
     assert manifest["timings_s"]["synthetic/extract"] < 5
 
 
-def test_lecot_runs_end_to_end(scene, tmp_path):
-    from matchers.pruner import WEIGHTS_DIR
-    weights = "bundled" if (WEIGHTS_DIR / "lecot.pth").exists() else "random"
+def test_lecot_runs_end_to_end_with_the_bundled_weights(scene, tmp_path):
+    from matchers.pruner import bundled_weights
+    weights = bundled_weights("lecot")
+    assert weights.exists(), f"{weights}: the bundled LeCoT weights belong to the repository"
     code = localize.main(["--dataset", "synthetic", "--data-dir", str(scene), "--outputs", str(tmp_path),
-                          "--matcher", "lecot", "--set", f"matcher.weights={weights}", *FAST])
+                          "--matcher", "lecot", *FAST])
     assert code == 0
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["config"]["matcher"]["name"] == "lecot"
-    assert (tmp_path / "results.txt").exists()
+    assert manifest["config"]["matcher"]["weights"] == "bundled"
+    with h5py.File(manifest["matches_loc"], "r") as f:
+        made_by = json.loads(f.attrs["config"])["matcher"]
+    assert made_by["weights_sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
+    assert (tmp_path / "results.txt").read_text().strip()
+
+
+def test_lecot_without_weights_is_refused_before_any_stage(scene, tmp_path, capsys, monkeypatch):
+    import matchers.pruner
+    monkeypatch.setattr(matchers.pruner, "WEIGHTS_DIR", tmp_path / "no-weights")
+    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "a"), "--matcher", "lecot",
+                        *FAST)
+    assert code == 2 and "--set matcher.weights" in err and str(tmp_path / "no-weights" / "lecot.pth") in err, err
+    assert "matcher.weights=random" in err, "the message says how to run untrained on purpose"
+    assert not list((tmp_path / "a").glob("feats-*")), "refused before extracting anything"
+    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "b"), "--matcher", "lecot",
+                        "--set", f"matcher.weights={tmp_path / 'model_best.pth'}", *FAST)
+    assert code == 2 and "--set matcher.weights" in err and "model_best.pth" in err, err
 
 
 def run_err(capsys, *args):
@@ -110,3 +134,44 @@ def test_query_missing_from_pairs(scene, tmp_path, capsys):
     pairs.write_text("query/day/day_0000.jpg db/db_0000.jpg\n")
     code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "c"), "--pairs-loc", str(pairs), *FAST)
     assert code == 2 and "loc.txt" in err and "no pairs" in err
+
+
+BUG = """
+import sys
+from loc_pipeline import extract, localize
+def bug(*args, **kwargs):
+    raise KeyError("descriptors")
+extract.main = bug
+sys.exit(localize.main(sys.argv[1:]))
+"""
+
+
+def test_a_bug_in_a_stage_ends_with_its_traceback_not_exit_2(scene, tmp_path):
+    """Only the project's error classes (matchers.base.UserError) become 'error:' + exit 2; a KeyError is a bug."""
+    done = subprocess.run([sys.executable, "-c", BUG, "--data-dir", str(scene), "--outputs", str(tmp_path), *FAST],
+                          capture_output=True, text=True, timeout=600, env=os.environ)
+    assert done.returncode not in (0, 2), done.stderr[-2000:]
+    assert "Traceback" in done.stderr and "KeyError: 'descriptors'" in done.stderr
+    assert "error: descriptors" not in done.stderr
+
+
+def test_a_user_error_in_a_stage_is_one_line_and_exit_2(scene, tmp_path, capsys, monkeypatch):
+    def bad_file(*args, **kwargs):
+        raise FormatError("features.h5: not a features file")
+
+    monkeypatch.setattr(localize.extract, "main", bad_file)
+    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path), *FAST)
+    assert code == 2 and err.strip() == "error: features.h5: not a features file"
+
+
+def test_reconstruct_cli_reports_user_errors_and_keeps_bugs(tmp_path, capsys, monkeypatch):
+    args = ["--images", str(tmp_path), "--outputs", str(tmp_path / "out")]
+    monkeypatch.setattr(reconstruct, "run", lambda *a, **k: (_ for _ in ()).throw(
+        reconstruct.ReconstructionError("3 of 9 images registered")))
+    assert reconstruct.main(args) == 2
+    assert capsys.readouterr().err.strip() == "error: 3 of 9 images registered"
+    assert reconstruct.main([*args, "--camera", "SIMPLE_RADIAL:a,b"]) == 2
+    assert "--camera" in capsys.readouterr().err
+    monkeypatch.setattr(reconstruct, "run", lambda *a, **k: {}["stats"])
+    with pytest.raises(KeyError, match="stats"):
+        reconstruct.main(args)

@@ -35,18 +35,23 @@ def cli(scene: Path, out: Path) -> subprocess.CompletedProcess:
                           timeout=900)
 
 
+def mount_tmpfs(mount_point: Path, size: str) -> None:
+    """A tmpfs of ``size`` at ``mount_point``, or skip the test where mounting is not permitted."""
+    mount_point.mkdir()
+    try:
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
+                              capture_output=True, text=True)
+    except FileNotFoundError:
+        pytest.skip("a small tmpfs: no 'mount' command here")
+    if done.returncode != 0:
+        pytest.skip(f"a small tmpfs: mounting one is not permitted here ({done.stderr.strip()})")
+
+
 @pytest.fixture
 def small_fs(tmp_path):
     """A 2 MiB tmpfs at ``tmp_path/fs``; ``small_fs.resize(MiB)`` grows it (frees space)."""
     mount_point = tmp_path / "fs"
-    mount_point.mkdir()
-    try:
-        done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount_point)],
-                              capture_output=True, text=True)
-    except FileNotFoundError:
-        pytest.skip("test_cli_on_a_full_tmpfs: no 'mount' command here")
-    if done.returncode != 0:
-        pytest.skip(f"test_cli_on_a_full_tmpfs: mounting a tmpfs is not permitted here ({done.stderr.strip()})")
+    mount_tmpfs(mount_point, "2m")
 
     class SmallFS:
         path = mount_point
@@ -165,3 +170,24 @@ def test_a_full_disk_outside_the_writers_is_reported_too(tmp_path, monkeypatch, 
     assert localize.main(["--outputs", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: no space left on the device writing {tmp_path}"), err
+
+
+def test_a_model_truncated_by_a_full_disk_is_refused(tmp_path):
+    """pycolmap's ``Reconstruction.write`` truncates files on a full disk without an error; ``write_model``
+    checks the sizes, removes the model and raises DiskFullError."""
+    import pycolmap
+    rec = pycolmap.Reconstruction()
+    rec.add_camera(pycolmap.Camera(model="SIMPLE_PINHOLE", width=640, height=480, params=[500, 320, 240]))
+    rng = np.random.default_rng(0)
+    for xyz in rng.random((3000, 3)):
+        rec.add_point3D(xyz, pycolmap.Track(), np.zeros(3, np.uint8))
+    io.write_model(rec, tmp_path / "roomy")
+    assert pycolmap.Reconstruction(str(tmp_path / "roomy")).num_points3D() == 3000
+    mount_point = tmp_path / "fs"
+    mount_tmpfs(mount_point, "64k")
+    try:
+        with pytest.raises(DiskFullError, match=r"writing .*points3D\.bin .*pycolmap wrote \d+ of its \d+ bytes"):
+            io.write_model(rec, mount_point)
+        assert not list(mount_point.glob("*.bin"))
+    finally:
+        subprocess.run(["umount", "-l", str(mount_point)], check=False)

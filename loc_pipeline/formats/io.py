@@ -80,6 +80,54 @@ def reporting_full_disk(path: Path) -> Iterator[None]:
         raise
 
 
+LOW_SPACE_BYTES = 1 << 20
+"""Below this much free space a pycolmap write error is taken for a full disk (pycolmap says nothing of ENOSPC)."""
+
+
+@contextmanager
+def reporting_full_disk_in_pycolmap(path: Path) -> Iterator[None]:
+    """pycolmap's writes to ``path`` (a database, a model) in the block: its RuntimeError when the disk is full
+    ("database or disk is full", or an error with under ``LOW_SPACE_BYTES`` free in the folder) becomes a
+    DiskFullError naming ``path``; an OSError is handled as in :func:`reporting_full_disk`."""
+    with reporting_full_disk(path):
+        try:
+            yield
+        except RuntimeError as err:
+            try:
+                low = shutil.disk_usage(Path(path).parent).free < LOW_SPACE_BYTES
+            except OSError:
+                low = False
+            if "disk is full" in str(err) or low:
+                raise disk_full_error(path, OSError(errno.ENOSPC, f"pycolmap: {err}")) from err
+            raise
+
+
+def write_model(rec: pycolmap.Reconstruction, folder: Path) -> None:
+    """``rec.write(folder)`` with the sizes of its files checked: pycolmap truncates them without an error when
+    the disk fills up (and reading a truncated file back can allocate without bound). A short file removes the
+    model and raises DiskFullError."""
+    folder = Path(folder)
+    with reporting_full_disk_in_pycolmap(folder / "points3D.bin"):
+        folder.mkdir(parents=True, exist_ok=True)
+        rec.write(str(folder))
+    for name, expected in model_file_sizes(rec).items():
+        size = (folder / name).stat().st_size if (folder / name).exists() else 0
+        if size != expected:
+            for stale in ("cameras", "images", "points3D", "frames", "rigs"):
+                (folder / f"{stale}.bin").unlink(missing_ok=True)
+            raise disk_full_error(folder / name, OSError(
+                errno.ENOSPC, f"pycolmap wrote {size} of its {expected} bytes, as it does on a full disk"))
+
+
+def model_file_sizes(rec: pycolmap.Reconstruction) -> dict[str, int]:
+    """The sizes of COLMAP's binary ``cameras.bin``, ``images.bin`` and ``points3D.bin`` for ``rec``: a count,
+    then per camera id, model, width, height and the parameters; per image id, pose, camera id, the name with its
+    NUL and the 2D points (x, y, 3D id); per point id, xyz, colour, error and the track (image id, 2D index)."""
+    return {"cameras.bin": 8 + sum(24 + 8 * len(cam.params) for cam in rec.cameras.values()),
+            "images.bin": 8 + sum(73 + len(im.name.encode()) + 24 * im.num_points2D() for im in rec.images.values()),
+            "points3D.bin": 8 + sum(51 + 8 * pt.track.length() for pt in rec.points3D.values())}
+
+
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
     """hloc's pair key: both names with '/' replaced by '-', joined by ``separator``."""
     return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
