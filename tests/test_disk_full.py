@@ -68,7 +68,7 @@ def assert_disk_full_reported(run: subprocess.CompletedProcess, out: Path) -> No
     assert run.returncode == 2, (run.returncode, run.stderr[-3000:])
     last = run.stderr.strip().splitlines()[-1]
     assert last.startswith("error: no space left on the device writing " + str(out)), last
-    assert "MiB free" in last and "rerun the same command: it resumes" in last, last
+    assert "MiB free in " + str(out) in last and "rerun the same command: it resumes" in last, last
     assert "Traceback" not in run.stderr, run.stderr[-3000:]
     assert not list(out.rglob("*.partial")), "a half-written file was left behind"
 
@@ -84,6 +84,7 @@ def test_cli_on_a_full_tmpfs_exits_2_and_resumes_to_the_clean_run(scene, small_f
     small_fs.resize(5)
     second = cli(scene, out)
     assert_disk_full_reported(second, out)
+    assert ".h5.parts" not in second.stderr.splitlines()[-1].split(" (")[0], "5 MiB should fill up in the merge"
     assert list(out.glob("*.h5.parts/part-*.h5"))
     small_fs.resize(64)
     assert cli(scene, out).returncode == 0
@@ -118,7 +119,8 @@ def test_extract_stage_on_a_full_disk_raises_and_resumes(scene, tmp_path, disk_b
     clean = extract.main(conf, images, tmp_path / "clean" / "features.h5")
     target = tmp_path / "full" / "features.h5"
     disk_budget(1_500_000)
-    with pytest.raises(DiskFullError, match=r"writing .*features\.h5\.parts/part-\d+\.h5 \(after .* MiB of it\)"):
+    written = r"writing .*features\.h5\.parts/part-\d+\.h5 \(\d+\.\d MiB of it written, "
+    with pytest.raises(DiskFullError, match=written):
         extract.main(conf, images, target)
     assert list(target.parent.glob("*.parts/part-*.h5")) and not list(target.parent.rglob("*.partial"))
     disk_budget(None)
@@ -155,7 +157,7 @@ def test_text_writer_on_a_full_disk_names_the_file_and_leaves_no_temporary(tmp_p
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(os, "fsync", fsync)
-    with pytest.raises(DiskFullError, match=r"writing .*results\.txt .*MiB free.*rerun"):
+    with pytest.raises(DiskFullError, match=r"writing .*results\.txt \(\d+\.\d MiB free in .*\); .*rerun"):
         io.atomic_write_text(tmp_path / "results.txt", "q 1 0 0 0 0 0 0\n")
     assert list(tmp_path.iterdir()) == []
 

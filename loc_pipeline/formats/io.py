@@ -51,17 +51,18 @@ class DiskFullError(UserError, OSError):
 def disk_full_error(path: Path | None, err: OSError, written: int | None = None) -> DiskFullError:
     """A one-line DiskFullError naming ``path`` (None: unknown), how much of it was ``written``, the free space
     of its folder and that a rerun resumes."""
-    what = f" writing {path}" if path else ""
+    details = [] if err.strerror in (None, os.strerror(errno.ENOSPC)) else [err.strerror]
     if written is not None:
-        what += f" (after {written / 2 ** 20:.1f} MiB of it)"
-    try:
-        free = f"; {Path(path).parent} has {shutil.disk_usage(Path(path).parent).free / 2 ** 20:.1f} MiB free" \
-            if path else ""
-    except OSError:
-        free = ""
-    full = DiskFullError(f"no space left on the device{what} ({err.strerror or err}{free}); free some space or "
-                         "pass another --outputs, then rerun the same command: it resumes from the files already "
-                         "finished")
+        details.append(f"{written / 2 ** 20:.1f} MiB of it written")
+    if path:
+        try:
+            details.append(f"{shutil.disk_usage(Path(path).parent).free / 2 ** 20:.1f} MiB free in {Path(path).parent}")
+        except OSError:
+            pass
+    where = f" writing {path}" if path else ""
+    full = DiskFullError(f"no space left on the device{where}" + (f" ({', '.join(details)})" if details else "")
+                         + "; free some space or pass another --outputs, then rerun the same command: it resumes "
+                         "from the files already finished")
     full.errno = err.errno
     full.filename = str(path) if path else None
     return full
