@@ -41,7 +41,7 @@ from matchers.nearest_neighbor import descriptor_similarity, find_nn, mutual_che
 from matchers.base import UserError
 
 from .formats.images import read_gray
-from .formats.h5store import H5Writer
+from .formats.h5store import H5Writer, h5_output
 from .formats.io import config_hash, open_h5, read_features, write_pairs
 
 logger = logging.getLogger("loc_pipeline")
@@ -150,11 +150,9 @@ def vocabulary(source: Callable[[str], torch.Tensor], db_names: Sequence[str], c
             desc = desc[np.sort(g.choice(len(desc), conf["descriptors_per_image"], replace=False))]
         sample.append(desc)
     centres = kmeans(torch.cat(sample), conf["vocabulary_size"], conf["kmeans_iterations"], conf["seed"])
-    tmp = path.with_name(path.name + ".partial")
-    with h5py.File(tmp, "w") as f:
+    with h5_output(path.with_name(path.name + ".partial"), "w", path) as (f, _):
         f.create_dataset("centres", data=centres.numpy())
         f.attrs["config_hash"] = tag
-    tmp.replace(path)
     return centres
 
 
