@@ -26,10 +26,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from matchers.base import merge_strict
+from matchers.base import UserError, merge_strict
 from matchers.candidates import candidate_mask, nearest_neighbors
 
-from .formats.h5store import H5Writer
+from .formats.h5store import H5Writer, h5_output
 from .formats.io import config_hash, open_h5, read_features, write_pairs
 
 logger = logging.getLogger("loc_pipeline")
@@ -41,6 +41,9 @@ DESCRIPTORS_TAG_KEYS = ("vocabulary_size", "descriptors_per_image", "kmeans_iter
 DESCRIPTORS_TAG_FIXED = {"pca_whitening": False, "pca_dim": 256}
 """The hash in ``vlad-<hash>.h5`` covers the vocabulary keys and these fixed values, the defaults of two keys
 configs held until PCA whitening was removed, so that outputs folders made with them keep their descriptors."""
+
+class RetrievalError(UserError, ValueError):
+    """Retrieval that cannot run as configured (e.g. too few descriptors for the vocabulary)."""
 
 
 def _descriptors(features: Path, name: str) -> torch.Tensor:
@@ -61,8 +64,8 @@ def nearest_word(x: torch.Tensor, centres: torch.Tensor, block: int = 65536) -> 
 def kmeans(x: torch.Tensor, k: int, iterations: int, seed: int) -> torch.Tensor:
     """k-means++ seeding and Lloyd iterations on (N, D) rows; empty clusters are re-seeded from the farthest rows."""
     if len(x) < k:
-        raise ValueError(f"k-means: {len(x)} descriptors for a vocabulary of {k} words; lower "
-                         "retrieval.vocabulary_size or add database images")
+        raise RetrievalError(f"k-means: {len(x)} descriptors for a vocabulary of {k} words; lower "
+                             "retrieval.vocabulary_size or add database images")
     g = torch.Generator().manual_seed(seed)
     centres = [x[torch.randint(len(x), (1,), generator=g)].squeeze(0)]
     d2 = ((x - centres[0]) ** 2).sum(1)
@@ -120,11 +123,9 @@ def vocabulary(source: Callable[[str], torch.Tensor], db_names: Sequence[str], c
             desc = desc[np.sort(g.choice(len(desc), conf["descriptors_per_image"], replace=False))]
         sample.append(desc)
     centres = kmeans(torch.cat(sample), conf["vocabulary_size"], conf["kmeans_iterations"], conf["seed"])
-    tmp = path.with_name(path.name + ".partial")
-    with h5py.File(tmp, "w") as f:
+    with h5_output(path.with_name(path.name + ".partial"), "w", path) as (f, _):
         f.create_dataset("centres", data=centres.numpy())
         f.attrs["config_hash"] = tag
-    tmp.replace(path)
     return centres
 
 

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from .base import BaseModel, ConfigError
+from .base import BaseModel, ConfigError, UserError
 from .candidates import Candidates, candidate_mask, nearest_neighbors
 from .nets.geometry import normalize_keypoints, pseudo_intrinsics
 from .protocol import RANSAC_THRESHOLD, RATIO_THRESHOLD
@@ -93,7 +93,7 @@ PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_inpu
 """The candidate settings of the pruners' papers (every 1-NN match), as opposed to the localization default."""
 
 
-class MissingWeightsError(FileNotFoundError):
+class MissingWeightsError(UserError, FileNotFoundError):
     """A pruner asked to run without weights; it never runs silently on random ones."""
 
 
