@@ -25,7 +25,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
+from .runtime.progress import tqdm
 
 from loc_pipeline.datasets.photometric import night_like, night_seed
 

@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 
 import cv2
 import numpy as np
-from tqdm import tqdm
+from .runtime.progress import tqdm
 
 from .formats.images import ImageError, list_images, read_gray
 from .runtime import executor as executor_mod, faults

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
+from .runtime.progress import tqdm
 
 from .runtime import faults
 from .formats.io import atomic_write_text, get_keypoints, get_matches, open_h5, parse_retrieval, write_poses

@@ -35,7 +35,7 @@ import cv2
 import h5py
 import numpy as np
 import torch
-from tqdm import tqdm
+from .runtime.progress import tqdm
 
 from matchers.nearest_neighbor import descriptor_similarity, find_nn, mutual_check
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
+from .runtime.progress import tqdm
 
 from .runtime import faults
 from .formats.io import get_keypoints, get_matches, read_pairs, unique_pairs

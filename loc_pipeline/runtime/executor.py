@@ -22,7 +22,7 @@ import os
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
-from tqdm import tqdm
+from .progress import tqdm
 
 from ..formats.h5store import H5Writer
 
