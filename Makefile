@@ -10,7 +10,7 @@ TORCH ?= torch==2.13.0
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "$(TORCH)"
-	$(PY) -m pip install --quiet -e ".[test,notebooks,ray]"
+	$(PY) -m pip install --quiet -e ".[test,notebooks,ray,report]"
 	touch $@
 
 install: $(VENV)/.installed

@@ -59,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write a benchmark submission (visuallocalization.net format, every query once)")
     executor.add_arguments(p)
     p.add_argument("--plots", action="store_true", help="write the standard figures as PNG next to the results")
+    p.add_argument("--no-report", action="store_true", help="do not write OUTPUTS/report.html (loc_pipeline.report)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -285,6 +286,9 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
         from .viz import save_plots
         for path in save_plots(out):
             print(f"plot: {path}")
+    if not args.no_report:
+        from . import report
+        report.after_run(out, splits)
     print(f"\nmanifest: {out / 'manifest.json'}")
     return manifest
 

@@ -10,7 +10,8 @@ logic. One module per subject:
 - ``tables``: recall per threshold and relative-pose tables drawn as figures;
 - ``curves``: cumulative pose errors and training logs;
 - ``runs``: a localization run read back from its outputs, its worst queries and their 2D-3D inliers;
-- ``two_view``: one pair with ground truth, each matcher's decisions and LeCoT's stages.
+- ``two_view``: one pair with ground truth, each matcher's decisions and LeCoT's stages;
+- ``scene3d``: the interactive 3D view of a map and its queries (plotly, an optional extra; returns a plotly Figure).
 """
 from .figures import (
     CONDITION_STYLES, GT_INLIER_PX, INLIER_COLOUR, KEPT_COLOUR, OUTLIER_COLOUR, PLOT_FILES, PRUNED_COLOUR,
@@ -28,3 +29,4 @@ from .two_view import (
     matcher_conf, nn_candidates, pair_inputs, pair_precision_recall_table, precision_recall, run_matcher,
     split_cameras,
 )
+from .scene3d import QueryPose, plot_scene, plotly_available, sample_points
