@@ -15,9 +15,12 @@ import datetime
 import html
 import json
 import logging
+import math
 import shlex
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from .formats.io import atomic_write_text, read_poses
 
@@ -135,6 +138,17 @@ def query_poses(split, truth: dict | None) -> list:
     return out
 
 
+def truth_agrees(queries: list) -> bool:
+    """Whether the ground truth reproduces errors.csv (e_t = distance of the centres) for every localized query;
+    a poses file found beside the run but belonging to another scene fails this check."""
+    from .viz.scene3d import centre
+    for q in queries:
+        if q.estimate is not None and q.truth is not None and q.error_t is not None and math.isfinite(q.error_t):
+            if abs(float(np.linalg.norm(centre(q.estimate) - centre(q.truth))) - q.error_t) > 1e-3 * (1 + q.error_t):
+                return False
+    return True
+
+
 def plotly_bundle() -> str:
     from plotly.offline import get_plotlyjs
     return "<script>" + get_plotlyjs() + "</script>"
@@ -197,13 +211,21 @@ def run_page(outputs_dir: Path, manifest: dict, gt: dict | None, max_points: int
     run = load_run(outputs_dir)
     gt = gt if gt is not None else {}
     if not gt and (gt_file := ground_truth_file(manifest, run.path)) is not None:
+        logger.info("report: ground truth for the 3D view from %s", gt_file)
         gt = {split.name: read_poses(gt_file) for split in run.splits}
     table = outputs_dir / "table.md"
     sections = [("Accuracy", markdown_tables(table.read_text()) if table.exists() else
                  "<p class='note'>No ground truth: no accuracy table (poses are in results.txt).</p>")]
-    scenes = [(split.name if len(run.splits) > 1 else "", pycolmap.Reconstruction(str(split.sfm)),
-               query_poses(split, gt.get(split.name))) for split in run.splits
-              if split.sfm is not None and (split.sfm / "images.bin").exists()]
+    scenes = []
+    for split in run.splits:
+        if split.sfm is None or not (split.sfm / "images.bin").exists():
+            continue
+        queries = query_poses(split, gt.get(split.name))
+        if not truth_agrees(queries):
+            logger.warning("WARNING: report: the ground truth found does not reproduce %s; not drawn "
+                           "(pass --gt FILE)", split.errors)
+            queries = query_poses(split, None)
+        scenes.append((split.name if len(run.splits) > 1 else "", pycolmap.Reconstruction(str(split.sfm)), queries))
     bundle, scene_html = scene_sections(scenes, max_points)
     sections.append(("3D view: the map and the localized queries", scene_html))
     pngs = figures(outputs_dir, num_queries)

@@ -2,7 +2,7 @@
 download, only the distribution's ``chromium`` (``apt-get install chromium``).
 
 ``open_page(path)`` loads a local HTML file, waits until ``ready_js`` is true, and returns what rendered: the
-console errors and uncaught exceptions, the load and ready times, and a way to evaluate JavaScript and take
+console errors and uncaught exceptions, the URLs it requested, the load and ready times, and a way to evaluate JavaScript and take
 screenshots. ``python tests/browser.py REPORT.html [SHOT.png]`` prints the timings (docs/benchmarks.md).
 """
 from __future__ import annotations
@@ -103,6 +103,7 @@ class Page:
     load_s: float = 0.0
     ready_s: float = 0.0
     errors: list[str] = field(default_factory=list)
+    requests: list[str] = field(default_factory=list)
 
     def evaluate(self, expression: str):
         result = self.tools.send("Runtime.evaluate", {"expression": expression, "returnByValue": True},
@@ -122,16 +123,20 @@ class Page:
         return base64.b64decode(self.tools.send("Page.captureScreenshot", params, self.session)["data"])
 
     def collect_errors(self) -> list[str]:
-        for event in self.tools.events:
+        """Console errors and uncaught exceptions since the last call (and the URLs requested, in ``requests``)."""
+        mine = [e for e in self.tools.events if e.get("sessionId") == self.session]
+        self.tools.events = [e for e in self.tools.events if e.get("sessionId") != self.session]
+        for event in mine:
             method, params = event.get("method"), event.get("params", {})
-            if method == "Runtime.consoleAPICalled" and params.get("type") in ("error", "assert"):
+            if method == "Network.requestWillBeSent":
+                self.requests.append(params["request"]["url"])
+            elif method == "Runtime.consoleAPICalled" and params.get("type") in ("error", "assert"):
                 self.errors.append(" ".join(str(a.get("value", a.get("description", ""))) for a in params["args"]))
             elif method == "Runtime.exceptionThrown":
                 details = params["exceptionDetails"]
                 self.errors.append(details.get("exception", {}).get("description", details.get("text", "")))
             elif method == "Log.entryAdded" and params["entry"].get("level") == "error":
                 self.errors.append(params["entry"].get("text", ""))
-        self.tools.events.clear()
         return self.errors
 
 
@@ -140,7 +145,7 @@ def open_page(tools: DevTools, path: Path, ready_js: str, timeout: float = 60.0)
     target = tools.send("Target.createTarget", {"url": "about:blank"})["targetId"]
     session = tools.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
     page = Page(tools, session)
-    for domain in ("Runtime", "Log", "Page"):
+    for domain in ("Runtime", "Log", "Page", "Network"):
         tools.send(f"{domain}.enable", session=session)
     start = time.monotonic()
     tools.send("Page.navigate", {"url": Path(path).resolve().as_uri()}, session)

@@ -45,6 +45,8 @@ def check_in_browser(tools: DevTools, page_path: Path, table_md: Path | None) ->
     import cv2
     page = open_page(tools, page_path, READY, timeout=120)
     assert page.errors == [], page.errors
+    assert page.requests and all(url.split(":")[0] in ("file", "data", "about") for url in page.requests), \
+        page.requests
     assert page.evaluate("document.querySelectorAll('.scene3d canvas').length") >= 1
     assert page.evaluate("document.querySelector('.scene3d .gl-container, .scene3d canvas') !== null")
     shot = cv2.imdecode(np.frombuffer(page.screenshot(".scene3d"), np.uint8), cv2.IMREAD_COLOR)
@@ -64,7 +66,8 @@ def check_in_browser(tools: DevTools, page_path: Path, table_md: Path | None) ->
 
 def test_localize_writes_a_self_contained_report(run_dir):
     text = (run_dir / "report.html").read_text()
-    assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", text), "the page fetches from the network"
+    outside_scripts = re.sub(r"<script>.*?</script>", "", text, flags=re.S)
+    assert not re.search(r"(src|href)\s*=\s*[\"']?(https?:)?//", outside_scripts), "the page links to the network"
     assert "plot_worst_queries" in text and "data:image/png;base64," in text
     table = (run_dir / "table.md").read_text()
     assert all(cell in text for row in report.table_cells(table) for cell in row if cell)
@@ -78,14 +81,12 @@ def test_report_opens_in_chromium_with_the_plot_and_the_table(run_dir, browser):
     check_in_browser(browser, run_dir / "report.html", run_dir / "table.md")
 
 
-def test_query_poses_carry_errors_inliers_and_ground_truth(run_dir):
-    from loc_pipeline.viz import load_run, read_errors
-    run = load_run(run_dir)
-    split = run.splits[0]
-    gt_file = report.ground_truth_file(run.manifest, run.path)
-    assert gt_file is not None and gt_file.name == "query_poses.txt"
+def test_query_poses_carry_errors_inliers_and_ground_truth(run_dir, small_town):
     from loc_pipeline.formats.io import read_poses
-    queries = report.query_poses(split, read_poses(gt_file))
+    from loc_pipeline.viz import load_run, read_errors
+    split = load_run(run_dir).splits[0]
+    queries = report.query_poses(split, read_poses(small_town / "gt" / "query_poses.txt"))
+    assert report.truth_agrees(queries)
     errors = read_errors(split.errors)
     assert {q.name for q in queries} == set(errors)
     for q in queries:
@@ -94,6 +95,9 @@ def test_query_poses_carry_errors_inliers_and_ground_truth(run_dir):
         if q.estimate is not None and np.isfinite(q.error_t):
             from loc_pipeline.viz.scene3d import centre
             assert np.linalg.norm(centre(q.estimate) - centre(q.truth)) == pytest.approx(q.error_t, abs=1e-4)
+    from loc_pipeline.viz import QueryPose
+    other = [QueryPose(**{**q.__dict__, "truth": q.estimate}) for q in queries]
+    assert not report.truth_agrees(other) or all(q.error_t == 0 or q.estimate is None for q in queries)
 
 
 def test_report_cli_rewrites_the_page_and_refuses_a_folder_without_manifest(run_dir, tmp_path, capsys):

@@ -160,7 +160,7 @@ def map_traces(rec, sample: SceneSample, size: float, max_cameras: int = 2000, s
         shown = [images[i] for i in keep]
     colours = [f"rgb({r},{g},{b})" for r, g, b in sample.rgb]
     points = go.Scatter3d(**_xyz(sample.xyz), mode="markers", name=sample.note, hoverinfo="skip",
-                          marker=dict(size=1.6, color=colours, line=dict(width=0)))
+                          marker=dict(size=2, color=colours, line=dict(width=0)))
     label = f"{len(images)} database cameras" if shown is images else \
         f"{len(shown)} of {len(images)} database cameras (seed 0)"
     lines = _lines([(cam_from_world(im), rec.cameras[im.camera_id]) for im in shown], size)
