@@ -2,7 +2,7 @@
 
 Builds the folder FAKE from a finished run RUN (e.g. the embedded scene's ``outputs/synthetic/nearest_neighbor``)
 with as many queries as asked over the same map: RUN's own queries as they are, plus fake ones placed up to
-3 m and 10° from a real query's ground truth, each with an estimate a few centimetres off it (so the worst
+3 m and 10° from a real query's ground truth, each with an estimate millimetres off it (so the worst
 queries of the gallery stay RUN's real ones, whose features exist), their errors evaluated by
 ``loc_pipeline.evaluate`` into ``errors.csv`` and ``table.md``. Then it writes FAKE/report.html and opens it in
 headless Chromium, and prints the page's size, the time to write it, and the time until the 3D view is drawn.
@@ -33,7 +33,7 @@ def make_pose(R: np.ndarray, t: np.ndarray):
     return pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
 
 
-def fake_run(run: Path, fake: Path, num_queries: int, seed: int = 0) -> Path:
+def fake_run(run: Path, fake: Path, num_queries: int, gt_file: Path | None = None, seed: int = 0) -> Path:
     """FAKE as described above; returns its ground-truth file."""
     from loc_pipeline import evaluate
     from loc_pipeline.formats.io import pose_to_line, read_poses, write_query_list
@@ -43,7 +43,7 @@ def fake_run(run: Path, fake: Path, num_queries: int, seed: int = 0) -> Path:
     real = load_run(run)
     split = real.splits[0]
     manifest = json.loads((run / "manifest.json").read_text())
-    gt = read_poses(ground_truth_file(manifest, real.path))
+    gt = read_poses(gt_file or ground_truth_file(manifest, real.path))
     queries = list(split.queries.items())
     results = split.results.read_text()
     log = split.log.read_text().splitlines()
@@ -59,8 +59,8 @@ def fake_run(run: Path, fake: Path, num_queries: int, seed: int = 0) -> Path:
         R = small_rotation(rng, 10) @ R0
         fname = f"query/fake/fake_{k:04d}.jpg"
         truth = make_pose(R, -R @ c)
-        Re = small_rotation(rng, 0.5) @ R
-        ce = c + rng.normal(size=3) * rng.uniform(0.002, 0.03)
+        Re = small_rotation(rng, 0.2) @ R
+        ce = c + rng.normal(size=3) * rng.uniform(0.0005, 0.005)
         gt_lines.append(pose_to_line(fname, truth))
         res_lines.append(pose_to_line(fname, make_pose(Re, -Re @ ce)))
         extra_q.append((fname, camera))
@@ -91,13 +91,14 @@ def main() -> int:
     p.add_argument("run", type=Path)
     p.add_argument("fake", type=Path)
     p.add_argument("--queries", type=int, default=1000)
+    p.add_argument("--gt", type=Path, help="RUN's ground truth (default: found as loc_pipeline.report does)")
     p.add_argument("--screenshot", type=Path)
     args = p.parse_args()
     from loc_pipeline import report
     from browser import DevTools, chromium_path, open_page
     if args.fake.exists():
         shutil.rmtree(args.fake)
-    gt = fake_run(args.run, args.fake, args.queries)
+    gt = fake_run(args.run, args.fake, args.queries, args.gt)
     start = time.perf_counter()
     assert report.main([str(args.fake), "--gt", str(gt)]) == 0
     written = time.perf_counter() - start
