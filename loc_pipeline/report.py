@@ -155,13 +155,15 @@ def plotly_bundle() -> str:
 
 
 def scene_div(fig, index: int) -> str:
-    """A 3D figure as a div and the script that draws it; counts drawn scenes in ``body[data-scenes-ready]``."""
+    """A 3D figure as a div and the script that draws it; counts drawn scenes in ``body[data-scenes-ready]`` and
+    their drawing time (ms, from the figure's script to plotly's promise) in ``body[data-scene-ms]``."""
     import plotly.io as pio
     spec = pio.to_json(fig, validate=False).replace("</", "<\\/")
     div = f"scene-{index}"
-    return (f"<div id='{div}' class='scene3d'></div><script>(function(){{var f={spec};"
+    return (f"<div id='{div}' class='scene3d'></div><script>(function(){{var t0=performance.now(),f={spec};"
             f"Plotly.newPlot('{div}',f.data,f.layout,{{responsive:true,displaylogo:false}}).then(function(){{"
-            "var b=document.body;b.dataset.scenesReady=(+(b.dataset.scenesReady||0))+1;});})();</script>")
+            "var b=document.body;b.dataset.scenesReady=(+(b.dataset.scenesReady||0))+1;"
+            "b.dataset.sceneMs=(+(b.dataset.sceneMs||0))+performance.now()-t0;});})();</script>")
 
 
 def scene_sections(scenes: list[tuple[str, object, list]], max_points: int) -> tuple[str, str]:

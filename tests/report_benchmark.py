@@ -106,13 +106,14 @@ def main() -> int:
     tools = DevTools(chromium_path())
     try:
         page = open_page(tools, page_path, "document.body.dataset.scenesReady >= 1", timeout=120)
+        drawing = float(page.evaluate("document.body.dataset.sceneMs")) / 1000
         if args.screenshot:
             args.screenshot.write_bytes(page.screenshot())
     finally:
         tools.close()
     print(f"{args.queries} queries: report.html {page_path.stat().st_size / 2**20:.1f} MiB, written in "
           f"{written:.1f} s; in headless Chromium: loaded {page.load_s:.2f} s, 3D view drawn {page.ready_s:.2f} s "
-          f"after navigation; console errors: {len(page.errors)} {page.errors[:3]}")
+          f"after navigation, {drawing:.2f} s of it in plotly's drawing; console errors: {len(page.errors)} {page.errors[:3]}")
     return 0
 
 
