@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 import h5py
 import numpy as np
 import torch
-from tqdm import tqdm
+from .runtime.progress import tqdm
 
 from matchers.base import UserError, merge_strict
 from matchers.candidates import candidate_mask, nearest_neighbors

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
+from .runtime.progress import tqdm
 
 from matchers.base import UserError
 
