@@ -287,7 +287,7 @@ def test_cli_end_to_end_on_synthetic_aachen_tree(tmp_path):
     root, src, _, _ = build_aachen_tree(tmp_path, num_db=36, num_day=3, num_night=3)
     gt = src / "gt" / "query_poses.txt"
     out = tmp_path / "out"
-    assert localize.main(["--dataset", "aachen", "--data-dir", str(root), "--gt", str(gt), "--outputs", str(out)]) == 0
+    assert localize.main(["--dataset", "aachen", "--data-dir", str(root), "--gt", str(gt), "--outputs", str(out), "--no-report"]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     summary = manifest["evaluation"]["summary"]["aachen"]
     assert summary["all"]["num_queries"] == 6 and summary["all"]["num_localized"] >= 3, summary

@@ -12,7 +12,7 @@ import pytest
 from loc_pipeline import localize, reconstruct
 from loc_pipeline.formats.io import FormatError
 
-FAST = ["--set", "extract.max_keypoints=1024"]
+FAST = ["--set", "extract.max_keypoints=1024", "--no-report"]
 
 
 @pytest.fixture(scope="module")

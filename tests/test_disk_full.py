@@ -18,7 +18,7 @@ from loc_pipeline.formats import io
 from loc_pipeline.formats.h5store import H5Writer
 from loc_pipeline.formats.io import DiskFullError, h5_differences
 
-ARGS = ["--set", "extract.max_keypoints=512"]
+ARGS = ["--set", "extract.max_keypoints=512", "--no-report"]
 
 
 @pytest.fixture(scope="module")

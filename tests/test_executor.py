@@ -19,7 +19,7 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                 reason="Ray is not installed: pip install -e '.[ray]' (the Makefile's test target does)")
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ["--set", "extract.max_keypoints=1024"]
+FAST = ["--set", "extract.max_keypoints=1024", "--no-report"]
 RAY = dict(executor.DEFAULT_CONF, name="ray", local_cpus=2, threads=1, chunk_images=4, chunk_pairs=8)
 
 

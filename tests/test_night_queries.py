@@ -39,7 +39,7 @@ def test_night_twins_have_the_day_camera_and_pose_and_rendered_pixels(tmp_path):
 
 
 def test_night_queries_need_ground_truth_and_a_dataset_without_its_own_night(tmp_path, capsys):
-    code = localize.main(["--dataset", "synthetic", "--night-queries", "1", "--outputs", str(tmp_path)])
+    code = localize.main(["--dataset", "synthetic", "--night-queries", "1", "--outputs", str(tmp_path), "--no-report"])
     assert code == 2
     assert "--night-queries: not for dataset 'synthetic'" in capsys.readouterr().err
     scene = shared_path("data", "strecha", "Herz-Jesus-P8")
@@ -64,7 +64,7 @@ def test_kitti_views_are_colmap_cameras_with_the_gps_ins_centres():
 def test_kitti_localization_with_night_queries(tmp_path):
     seq = shared_path("data", "train", "kitti-2")
     out = tmp_path / "kitti"
-    args = ["--dataset", "kitti", "--data-dir", str(seq), "--outputs", str(out), "--folds", "3",
+    args = ["--dataset", "kitti", "--data-dir", str(seq), "--outputs", str(out), "--no-report", "--folds", "3",
             "--night-queries", "5", "--set", "extract.max_keypoints=1024",
             "--set", "pairs.db.method=poses", "--set", "pairs.db.num_matched=5",
             "--set", "pairs.loc.method=vlad", "--set", "pairs.loc.num_matched=5"]

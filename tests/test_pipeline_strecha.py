@@ -17,7 +17,7 @@ from conftest import shared_path
 def strecha_run(tmp_path_factory):
     data = shared_path("data", "strecha")
     out = tmp_path_factory.mktemp("strecha")
-    code = localize.main(["--dataset", "strecha", "--data-dir", str(data), "--outputs", str(out)])
+    code = localize.main(["--dataset", "strecha", "--data-dir", str(data), "--outputs", str(out), "--no-report"])
     assert code == 0
     return out, json.loads((out / "manifest.json").read_text())
 
@@ -82,7 +82,7 @@ def test_custom_dataset_from_a_colmap_model(tmp_path, strecha_run):
     gt = write_poses(tmp_path / "gt.txt", split.gt, basename=False)
     code = localize.main(["--dataset", "custom", "--images", str(split.image_dir), "--reference",
                           str(split.reference_model), "--queries", str(queries), "--gt", str(gt),
-                          "--outputs", str(tmp_path / "out"), "--set", "extract.max_keypoints=2048"])
+                          "--outputs", str(tmp_path / "out"), "--set", "extract.max_keypoints=2048", "--no-report"])
     assert code == 0
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
     day = manifest["evaluation"]["summary"]["custom"]["day"]

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 import matchers
 from loc_pipeline.datasets import synthetic
 
-ARGS = ["--set", "extract.max_keypoints=512"]
+ARGS = ["--set", "extract.max_keypoints=512", "--no-report"]
 
 
 def h5_contents(path: Path) -> dict:
