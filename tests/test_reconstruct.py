@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 
 def strecha_centers(scene: Path) -> dict[str, np.ndarray]:
-    return {v.name: -v.R.T @ v.t for v in dump.load_strecha(scene)}
+    return {Path(v.name).name: -v.R.T @ v.t for v in dump.load_strecha(scene).views}
 
 
 def run_cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -50,15 +50,18 @@ def test_reconstructs_every_strecha_image_within_centimetres(fountain):
 
 
 def test_sfm_labels_agree_with_ground_truth_labels(fountain):
-    """The same correspondences labelled with the SfM poses and with Strecha's surveyed poses."""
-    scene, out, _ = fountain
-    gt = {v.name: v for v in dump.load_strecha(scene)}
-    sfm = {v.name: v for v in dump.load_colmap(scene / "images", out / "sfm")}
+    """The same candidates (the reconstruction's own features) labelled with the SfM poses and with Strecha's
+    surveyed poses."""
+    from loc_pipeline.match import FeatureCache
+
+    scene, out, manifest = fountain
+    gt = {Path(v.name).name: v for v in dump.load_strecha(scene).views}
+    sfm = {v.name: v for v in dump.load_colmap(scene / "images", out / "sfm").views}
     names = sorted(gt)
     agree, total, rot_err = 0, 0, []
+    cache = FeatureCache(Path(manifest["features"]))
     for a, b in [(names[i], names[i + k]) for k in (1, 2) for i in range(len(names) - k)]:
-        fa = dump.sift_features(dump.cv2.imread(str(gt[a].path), 0), 1000)
-        fb = dump.sift_features(dump.cv2.imread(str(gt[b].path), 0), 1000)
+        fa, fb = dump.as_arrays(cache(a)), dump.as_arrays(cache(b))
         labels = []
         for views in (gt, sfm):
             rec = dump.make_pair(views[a], views[b], fa, fb)
@@ -68,6 +71,7 @@ def test_sfm_labels_agree_with_ground_truth_labels(fountain):
                                                      -1, 1))))
         agree += int((labels[0] == labels[1]).sum())
         total += len(labels[0])
+    cache.close()
     assert agree / total > 0.97, agree / total
     assert max(rot_err) < 0.5, rot_err
 
@@ -132,11 +136,11 @@ def test_custom_dataset_without_reference_builds_the_map_and_localizes(tmp_path)
     from loc_pipeline import localize
     from loc_pipeline.formats.io import read_poses
     scene = shared_path("data", "strecha", "fountain-P11")
-    views = {v.name: v for v in dump.load_strecha(scene)}
+    views = {Path(v.name).name: v for v in dump.load_strecha(scene).views}
     held_out = ("0003.jpg", "0007.jpg", "0010.jpg")
     queries = tmp_path / "queries.txt"
-    queries.write_text("".join(f"{n} PINHOLE 1536 1024 {views[n].K[0, 0]} {views[n].K[1, 1]} {views[n].K[0, 2] + 0.5} "
-                               f"{views[n].K[1, 2] + 0.5}\n" for n in held_out))
+    queries.write_text("".join(f"{n} PINHOLE 1536 1024 {views[n].K[0, 0]} {views[n].K[1, 1]} {views[n].K[0, 2]} "
+                               f"{views[n].K[1, 2]}\n" for n in held_out))
     out = tmp_path / "out"
     assert localize.main(["--dataset", "custom", "--images", str(scene / "images"), "--queries", str(queries),
                           "--outputs", str(out), *ARGS]) == 0

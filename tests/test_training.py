@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import h5py
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 from matchers.training import data as tdata
-from loc_pipeline import dump as tdump
+from loc_pipeline import config, dump as tdump
 from matchers.training import metrics
 from matchers.training.train import parse_args, train
 
@@ -39,14 +40,14 @@ def test_oanet_format_roundtrip(tmp_path):
     path = tmp_path / "pairs.h5"
     assert tdata.write_pairs(path, pairs) == 3
     with h5py.File(path, "r") as f:
-        assert sorted(f.keys()) == sorted(tdata.KEYS)
+        assert sorted(f.keys()) == sorted(tdata.KEYS + ("ratios1",))
         assert sorted(f["xs"].keys()) == ["0", "1", "2"]
         assert f["xs"]["1"].shape == (1, 100, 4) and f["xs"]["1"].dtype == np.float32
         assert f["ys"]["0"].shape == (100, 1) and f["Rs"]["0"].shape == (3, 3) and f["ts"]["0"].shape == (3, 1)
         assert f["f1s"]["2"].shape == (1, 2) and f["cx1s"]["0"].shape == (1,)
     back = tdata.read_pairs(path)
     for a, b in zip(pairs, back):
-        for key in tdata.KEYS:
+        for key in tdata.KEYS + ("ratios1",):
             np.testing.assert_allclose(np.asarray(a[key], np.float32).reshape(-1), b[key].reshape(-1), rtol=1e-6)
     item = tdata.CorrespondenceDataset(path)[0]
     E = tdata.essential_np(item["R"], item["t"])
@@ -98,7 +99,7 @@ def test_init_fine_tunes_from_weights(tiny_dump, tmp_path):
 
 
 def test_overlapping_pairs_uses_either_direction():
-    views = [tdump.View(n, None, np.eye(3), np.eye(3), np.zeros(3)) for n in ("a", "b", "q")]
+    views = [tdump.View(n, np.eye(3), np.eye(3), np.zeros(3)) for n in ("a", "b", "q")]
     overlap = {"a": {"b": 0.5}, "q": {"a": 0.35, "b": 0.1}}
     assert tdump.overlapping_pairs(views, overlap, 0.3) == [(0, 1), (0, 2), (1, 0), (2, 0)]
     assert tdump.overlapping_pairs(views, overlap, 0.05) == [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
@@ -137,7 +138,7 @@ def test_pose_errors_and_failures():
     assert metrics.eval_nondecompose(pts, pts, np.full((3, 3), np.nan), np.eye(3), [1, 0, 0], np.ones(3)) == metrics.FAIL
 
 
-def test_bundled_model_beats_nn_ransac():
+def test_bundled_model_beats_nn_ransac(tmp_path):
     castle = SHARED / "data" / "strecha" / "castle-P19"
     if not castle.is_dir():
         pytest.skip(f"real data not found at {castle} (the shared data folder is absent on this machine)")
@@ -149,8 +150,10 @@ def test_bundled_model_beats_nn_ransac():
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    views = tdump.load_strecha(castle)[:6]
-    pairs = tdump.dump_views(views, 60.0, 15, 2000, None, np.random.default_rng(0))
+    source = tdump.load_strecha(castle)
+    source.views = source.views[:6]
+    settings = tdump.Settings(tdump.extract_conf(config.load()), tmp_path)
+    pairs = tdump.dump_source(source, settings, np.random.default_rng(0))
     assert len(pairs) >= 6
     cv2.setRNGSeed(0)
     base = metrics.summarize(evaluate_baseline(pairs))["mAP20_ransac"]
@@ -205,20 +208,25 @@ def test_night_like_is_dark_noisy_uneven_and_deterministic():
         night_like(day.astype(np.float32), 0)
 
 
-def test_kitti_loader_and_frame_gap_pairs():
+def test_kitti_loader_and_frame_gap_pairs(tmp_path):
     seq = SHARED / "data" / "train" / "kitti-1"
     if not seq.is_dir():
         pytest.skip(f"real data not found at {seq} (the shared data folder is absent on this machine)")
-    views = tdump.load_kitti(seq)
+    views = tdump.load_kitti(seq).views
     assert len(views) == 51 and views[0].K[0, 0] == pytest.approx(707.0912)
+    assert views[0].name == "image_l/000000.png" and views[0].night_key == "kitti-1/000000.png"
     np.testing.assert_allclose(views[0].R, np.eye(3), atol=1e-9)
     centre = -views[1].R.T @ views[1].t
     np.testing.assert_allclose(centre, [-1.401751e-02, -2.820321e-02, 1.198998], atol=1e-6)  # poses.txt line 2
     pairs = tdump.frame_gap_pairs(views, range(2, 9))
     assert (0, 1) not in pairs and (0, 2) in pairs and (2, 0) in pairs and (0, 9) not in pairs
-    recs = tdump.dump_views(views[:12], 60.0, 15, 1000, None, np.random.default_rng(0), "kitti",
-                            tdump.frame_gap_pairs(views[:12], range(3, 4)), night_fraction=0.5, night_base_seed=1)
+    source = tdump.Source("kitti-1", seq, views[:12], tdump.frame_gap_pairs(views[:12], range(3, 4)))
+    settings = tdump.Settings({**tdump.extract_conf(config.load()), "max_keypoints": 1000}, tmp_path,
+                              night_fraction=0.5, night_seed=1)
+    recs = tdump.dump_source(source, settings, np.random.default_rng(0))
     assert len(recs) >= 10
+    copies = len(list((tmp_path / "kitti-1" / "night-s1" / "image_l").glob("*.png")))
+    assert 0 < copies <= settings.summary["kitti-1"]["night"]
     assert np.mean([float((r["ys"] < 1e-4).mean()) for r in recs]) > 0.1
 
 
@@ -256,3 +264,95 @@ def test_candidates_leaving_no_pair_name_the_file(tiny_dump, tmp_path):
 def test_min_corr_below_the_networks_minimum_is_refused(tiny_dump, tmp_path):
     with pytest.raises(SystemExit, match="--min-corr 8: lecot needs at least 32"):
         _train("lecot", tiny_dump, tmp_path / "few", 2, ["--candidates", "ratio-mutual", "--min-corr", "8"])
+
+
+def test_dump_candidates_are_the_pipelines_nn_ratio_matches(small_town, tmp_path):
+    """The same features.h5, made by the extract stage: the NN-ratio (0.8, mutual) matches selected from a dump's
+    stored side information are those of ``loc_pipeline.match`` with the default matcher."""
+    from loc_pipeline import match
+    from loc_pipeline.formats.io import names_to_pair, open_h5
+
+    conf = config.load(overrides=["extract.max_keypoints=1024"])
+    nn_ratio = conf["matcher"]
+    assert (nn_ratio["name"], nn_ratio["ratio_threshold"], nn_ratio["do_mutual_check"]) == ("nearest_neighbor", 0.8, True)
+    source = tdump.load_colmap(small_town / "images_upright", small_town / "3D-models" / "reference")
+    index = {v.name: i for i, v in enumerate(source.views)}
+    overlap = json.loads((small_town / "scene.json").read_text())["db_overlap"]
+    shares = sorted(((c, index[a], index[b]) for a, rows in overlap.items() for b, c in rows), reverse=True)
+    pairs = [(i, j) for _, i, j in shares[:4]]
+    settings = tdump.Settings(tdump.extract_conf(conf), tmp_path)
+    features = tdump.source_features(source, settings, {i for p in pairs for i in p}, set())
+    with open_h5(features) as f:
+        assert json.loads(f.attrs["config"])["extract"] == tdump.extract_conf(conf)
+    names = [(source.views[i].name, source.views[j].name) for i, j in pairs]
+    (tmp_path / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in names))
+    matches = match.main(nn_ratio, tmp_path / "pairs.txt", features, tmp_path / "matches.h5")
+    cache = match.FeatureCache(features)
+    kept = 0
+    with open_h5(matches) as f:
+        for (i, j), (a, b) in zip(pairs, names):
+            fa, fb = (tdump.as_arrays(cache(n)) for n in (a, b))
+            rec = tdump.make_pair(source.views[i], source.views[j], fa, fb)
+            n = len(fa["keypoints"])
+            for key, shape in (("xs", (1, n, 4)), ("ys", (n, 1)), ("ratios", (n,)), ("ratios1", (n,)),
+                               ("mutuals", (n,)), ("sims", (n,))):
+                assert np.shape(rec[key]) == shape, key
+            selected = (rec["ratios"] <= 0.8) & (rec["ratios1"] <= 0.8) & (rec["mutuals"] > 0.5)
+            m0 = f[names_to_pair(a, b)]["matches0"][()]
+            at_threshold = (np.abs(rec["ratios"] - 0.8) < 1e-5) | (np.abs(rec["ratios1"] - 0.8) < 1e-5)
+            assert np.array_equal(selected[~at_threshold], (m0 > -1)[~at_threshold])
+            both = selected & (m0 > -1)
+            x2 = tdump.normalize(fb["keypoints"][m0[both]], source.views[j].K)
+            np.testing.assert_allclose(rec["xs"][0, both, 2:], x2, atol=1e-9)
+            kept += int(both.sum())
+    cache.close()
+    assert kept > 100
+
+
+def test_dump_cli_writes_format_2_from_the_extract_stage(small_town, tmp_path):
+    """``--dataset custom``: features extracted into the work folder with the config's extract conf, reused by
+    ``--features``; the dump's attributes record the format and that conf; a file of another conf is refused."""
+    from loc_pipeline.formats.io import FormatError
+
+    args = ["--dataset", "custom", "--images", str(small_town / "images_upright"), "--model",
+            str(small_town / "3D-models" / "reference"), "--set", "extract.max_keypoints=512", "--max-pairs", "6",
+            "--min-inliers", "1", "--night-fraction", "0.5", "--night-seed", "3"]
+    out = tmp_path / "town.h5"
+    assert tdump.main([*args, "--workdir", str(tmp_path / "work"), "--out", str(out)]) == 0
+    attrs = tdata.read_attrs(out)
+    conf = tdump.extract_conf(config.load(overrides=["extract.max_keypoints=512"]))
+    assert attrs["dump_format"] == tdata.DUMP_FORMAT == 2
+    assert attrs["extract"] == {**conf, "backend": "opencv"}
+    features = Path(attrs["sources"]["images_upright"]["features"])
+    assert features.parent == tmp_path / "work" / "images_upright" and features.exists()
+    pairs = tdata.read_pairs(out)
+    assert len(pairs) == 6
+    for pair in pairs:
+        n = pair["xs"].reshape(-1, 4).shape[0]
+        assert 0 < n <= 512 and pair["ratios1"].shape == pair["sims"].shape == pair["mutuals"].shape == (n,)
+        assert np.all((pair["ratios1"] >= 0) & (pair["ratios1"] <= 1)) and np.all(pair["sims"] <= 1.0 + 1e-6)
+    stamp = features.stat().st_mtime_ns
+    again = tmp_path / "again.h5"
+    assert tdump.main([*args, "--features", str(features), "--workdir", str(tmp_path / "work"),
+                       "--out", str(again)]) == 0
+    assert features.stat().st_mtime_ns == stamp
+    for a, b in zip(pairs, tdata.read_pairs(again)):
+        np.testing.assert_array_equal(a["xs"], b["xs"])
+    with pytest.raises(FormatError, match="config"):
+        tdump.main([*args, "--set", "extract.max_keypoints=256", "--features", str(features), "--out",
+                    str(tmp_path / "other.h5")])
+
+
+def test_format_1_dumps_stay_readable_and_are_told_apart(tmp_path):
+    old = tmp_path / "old.h5"
+    pairs = tdump.geometric_pairs(2, np.random.default_rng(0), n_corr=64)
+    for pair in pairs:
+        del pair["ratios1"]
+    tdata.write_pairs(old, pairs)
+    assert tdata.read_attrs(old)["dump_format"] == 1
+    back = tdata.read_pairs(old)
+    assert "ratios1" not in back[0] and back[0]["ratios"].shape == (64,) and back[0]["mutuals"].shape == (64,)
+    with pytest.raises(ValueError, match="format-1"):
+        tdata.write_pairs(old, tdump.geometric_pairs(1, np.random.default_rng(1), n_corr=64), start=2,
+                          attrs={"dump_format": tdata.DUMP_FORMAT})
+

@@ -1,10 +1,13 @@
 """OANet-format correspondence dumps: hdf5 read/write, a torch Dataset and a subsampling collate.
 
 The layout is the one CNe/OANet/CLNet/LeCoT share (spec §6): top-level groups ``xs, ys, Rs, ts, ratios, mutuals,
-cx1s, cy1s, cx2s, cy2s, f1s, f2s``, each holding one float32 dataset per pair named ``"0", "1", ...``.
+cx1s, cy1s, cx2s, cy2s, f1s, f2s``, each holding one float32 dataset per pair named ``"0", "1", ...``. Dumps of
+format 2 add ``ratios1`` (the 1-NN's own ratio looking back into image 0) and ``sims`` (cosine similarity), and
+say in the file's attributes how they were made (:func:`read_attrs`).
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -27,7 +30,16 @@ SHAPES = {
     "cy2s": lambda n: (1,),
     "f1s": lambda n: (1, 2),
     "f2s": lambda n: (1, 2),
+    "ratios1": lambda n: (n,),
+    "sims": lambda n: (n,),
 }
+OPTIONAL_KEYS = ("ratios1", "sims")
+"""Per-correspondence groups a dump may hold besides ``KEYS``; a file holds each for every pair or for none."""
+
+DUMP_FORMAT = 2
+"""What a dump's ``dump_format`` attribute says. 1 (files without the attribute): the dump's own SIFT-2000 with raw
+descriptors and its own 1-NN, no ``ratios1``. 2: the localization pipeline's features (its ``extract`` conf in the
+``extract`` attribute) and candidates (``matchers.candidates.nearest_neighbors``), with ``ratios1`` and ``sims``."""
 
 
 def skew(t: np.ndarray) -> np.ndarray:
@@ -53,30 +65,62 @@ def episym_np(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarray:
     return num * (1.0 / (Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + 1e-15) + 1.0 / (Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2 + 1e-15))
 
 
-def _check_pair(pair: dict) -> dict:
+def _check_pair(pair: dict, keys: Sequence[str]) -> dict:
     n = np.asarray(pair["xs"]).reshape(-1, 4).shape[0]
     out = {}
-    for key in KEYS:
+    for key in keys:
         if key not in pair:
             raise KeyError(f"pair is missing '{key}'")
         out[key] = np.asarray(pair[key], dtype=np.float32).reshape(SHAPES[key](n))
     return out
 
 
-def write_pairs(path: str | Path, pairs: Iterable[dict], start: int = 0) -> int:
-    """Write pairs (dicts with the 12 keys) to an OANet hdf5 file; returns the number written."""
+def write_pairs(path: str | Path, pairs: Iterable[dict], start: int = 0, attrs: dict | None = None) -> int:
+    """Write pairs (dicts with the 12 keys, and the optional ones of the first pair in every pair) to an OANet
+    hdf5 file; returns the number written. ``attrs`` become the file's attributes (dicts and lists as JSON);
+    appending (``start`` > 0) with attributes that differ from the file's is refused."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     mode = "a" if start else "w"
+    encoded = {k: json.dumps(v, sort_keys=True) if isinstance(v, (dict, list, tuple)) or v is None else v
+               for k, v in (attrs or {}).items()}
     count = 0
     with h5py.File(path, mode) as f:
-        groups = {k: (f[k] if k in f else f.create_group(k)) for k in KEYS}
+        if start:
+            _check_attrs(path, f, encoded)
+        f.attrs.update(encoded)
+        keys: tuple[str, ...] | None = None
         for i, pair in enumerate(pairs, start):
-            pair = _check_pair(pair)
-            for key in KEYS:
+            if keys is None:
+                keys = KEYS + tuple(k for k in OPTIONAL_KEYS if k in pair or (start and k in f))
+                groups = {k: (f[k] if k in f else f.create_group(k)) for k in keys}
+            pair = _check_pair(pair, keys)
+            for key in keys:
                 groups[key].create_dataset(str(i), data=pair[key])
             count += 1
     return count
+
+
+def _check_attrs(path: Path, f: h5py.File, attrs: dict) -> None:
+    for key, value in attrs.items():
+        if key in f.attrs and f.attrs[key] != value:
+            raise ValueError(f"{path}: attribute '{key}' is {f.attrs[key]!r}, the pairs to append say {value!r}")
+    if "dump_format" in attrs and "dump_format" not in f.attrs and len(f.get("xs", {})):
+        raise ValueError(f"{path}: a format-1 dump (no 'dump_format' attribute); write format-2 pairs to a new file")
+
+
+def read_attrs(path: str | Path) -> dict:
+    """A dump's attributes, JSON decoded; ``dump_format`` is 1 for files written without one."""
+    with h5py.File(path, "r") as f:
+        out = {}
+        for key, value in f.attrs.items():
+            value = value.decode() if isinstance(value, bytes) else value
+            try:
+                out[key] = json.loads(value) if isinstance(value, str) else value
+            except json.JSONDecodeError:
+                out[key] = value
+    out["dump_format"] = int(out.get("dump_format", 1))
+    return out
 
 
 def num_pairs(path: str | Path) -> int:
@@ -85,10 +129,11 @@ def num_pairs(path: str | Path) -> int:
 
 
 def read_pair(f: h5py.File, idx: int) -> dict:
-    """One pair of an open OANet hdf5 file as float32 arrays (missing optional groups filled)."""
+    """One pair of an open OANet hdf5 file as float32 arrays; missing ``ratios``/``mutuals`` are filled with
+    zeros, the optional groups (``ratios1``, ``sims``) are returned only where the file has them."""
     name = str(idx)
     out = {}
-    for key in KEYS:
+    for key in KEYS + OPTIONAL_KEYS:
         if key in f and name in f[key]:
             out[key] = np.asarray(f[key][name], dtype=np.float32)
     n = out["xs"].reshape(-1, 4).shape[0]
@@ -139,8 +184,9 @@ def restrict(pair: dict, keep: np.ndarray) -> dict:
     out = dict(pair)
     out["xs"] = pair["xs"].reshape(n, 4)[keep][None]
     out["ys"] = pair["ys"].reshape(n, -1)[keep]
-    out["ratios"] = pair["ratios"].reshape(n)[keep]
-    out["mutuals"] = pair["mutuals"].reshape(n)[keep]
+    for key in ("ratios", "mutuals") + OPTIONAL_KEYS:
+        if key in pair:
+            out[key] = pair[key].reshape(n)[keep]
     return out
 
 
