@@ -224,8 +224,9 @@ def make_pair(a: View, b: View, fa: dict, fb: dict) -> dict | None:
     if base <= 1e-5 or len(ka) < 8 or len(kb) < 8:
         return None
     dt = dt / base
-    cand = nearest_neighbors(torch.as_tensor(np.asarray(fa["descriptors"]), dtype=torch.float32).reshape(1, -1, len(ka)),
-                             torch.as_tensor(np.asarray(fb["descriptors"]), dtype=torch.float32).reshape(1, -1, len(kb)))
+    da = torch.as_tensor(np.asarray(fa["descriptors"]), dtype=torch.float32).reshape(1, -1, len(ka))
+    db = torch.as_tensor(np.asarray(fb["descriptors"]), dtype=torch.float32).reshape(1, -1, len(kb))
+    cand = nearest_neighbors(da, db)
     nn = cand.matches0[0].numpy()
     x1 = normalize(ka, a.K)
     x2 = normalize(kb[nn], b.K)

@@ -274,7 +274,8 @@ def test_dump_candidates_are_the_pipelines_nn_ratio_matches(small_town, tmp_path
 
     conf = config.load(overrides=["extract.max_keypoints=1024"])
     nn_ratio = conf["matcher"]
-    assert (nn_ratio["name"], nn_ratio["ratio_threshold"], nn_ratio["do_mutual_check"]) == ("nearest_neighbor", 0.8, True)
+    assert (nn_ratio["name"], nn_ratio["ratio_threshold"], nn_ratio["do_mutual_check"]) == \
+        ("nearest_neighbor", 0.8, True)
     source = tdump.load_colmap(small_town / "images_upright", small_town / "3D-models" / "reference")
     index = {v.name: i for i, v in enumerate(source.views)}
     overlap = json.loads((small_town / "scene.json").read_text())["db_overlap"]
