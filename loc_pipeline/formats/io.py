@@ -280,19 +280,25 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, object]:
 # --------------------------------------------------------------------------------------------------- text formats
 def read_pairs(path: Path) -> list[tuple[str, str]]:
     """Pairs file: one ``name0 name1`` per line (hloc); blank lines and ``#`` comments skipped."""
+    return [(parts[0], parts[1]) for _, parts in data_lines(path, "pairs file", 2, "name0 name1")]
+
+
+def data_lines(path: Path, what: str, min_fields: int, expected: str) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of every line of a text file that is not blank or a ``#`` comment; a missing file or
+    a line with fewer than ``min_fields`` fields is refused naming the file (and line)."""
     path = Path(path)
     if not path.exists():
-        raise MissingFileError(f"{path}: pairs file not found")
-    pairs = []
+        raise MissingFileError(f"{path}: {what} not found")
+    out = []
     for i, line in enumerate(path.read_text().splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
         parts = line.split()
-        if len(parts) < 2:
-            raise FormatError(f"{path}:{i}: expected 'name0 name1', got {line!r}")
-        pairs.append((parts[0], parts[1]))
-    return pairs
+        if len(parts) < min_fields:
+            raise FormatError(f"{path}:{i}: expected '{expected}', got {line!r}")
+        out.append((i, parts))
+    return out
 
 
 def write_pairs(path: Path, pairs: Iterable[tuple[str, str]]) -> Path:
@@ -311,16 +317,8 @@ def parse_retrieval(path: Path) -> dict[str, list[str]]:
 def read_query_list(path: Path, allow_empty: bool = False) -> list[tuple[str, pycolmap.Camera]]:
     """Query list with intrinsics: ``name MODEL WIDTH HEIGHT params...`` per line (Aachen, hloc)."""
     path = Path(path)
-    if not path.exists():
-        raise MissingFileError(f"{path}: query list not found")
     queries = []
-    for i, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) < 5:
-            raise FormatError(f"{path}:{i}: expected 'name MODEL WIDTH HEIGHT params...', got {line!r}")
+    for i, parts in data_lines(path, "query list", 5, "name MODEL WIDTH HEIGHT params..."):
         name, model, width, height, *params = parts
         try:
             camera = pycolmap.Camera(model=model, width=int(width), height=int(height),
