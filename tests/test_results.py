@@ -176,10 +176,15 @@ def test_unknown_sections_and_a_missing_out_are_refused(tmp_path, capsys):
     assert "--out DIR is required" in capsys.readouterr().err
 
 
-def test_results_md_is_written_only_into_out(tmp_path):
-    assert results.main(["--only", "dumps", "--out", str(tmp_path / "o"), "--runs", str(tmp_path / "r")]) == 0
+def test_results_md_is_written_only_into_out(tmp_path, monkeypatch):
+    empty = results.Section("empty", "A section without commands", (), results.tables.render_placeholder, 0,
+                            note="nothing to run")
+    monkeypatch.setattr(results, "sections", lambda: [empty])
+    monkeypatch.chdir(tmp_path)
+    assert results.main(["--only", "empty", "--out", str(tmp_path / "o"), "--runs", str(tmp_path / "r")]) == 0
     text = (tmp_path / "o" / "results.md").read_text()
-    assert "## Bundled weights on dumps of the pipeline's features" in text and "`--only dumps`" in text
+    assert "## A section without commands" in text and "`--only empty`" in text and "(nothing to run)" in text
+    assert {p.name for p in tmp_path.iterdir()} <= {"o", "r"}, "nothing written outside --out and --runs"
 
 
 @pytest.mark.slow

@@ -87,6 +87,9 @@ CASTLE_DUMP = Step("dump", ("loc_pipeline.dump", *STRECHA[:2], "--data-dir", "..
 KITTI2_DUMP = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0.5", "--night-seed", "2",
                             "--max-pairs", "200", "--out", "$RUNS/dumps/kitti2_val.h5"),
                    creates="$RUNS/dumps/kitti2_val.h5")
+KITTI2_DUMP_V2 = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0.5", "--night-seed", "2",
+                               "--max-pairs", "200", "--workdir", "$RUNS/dumps/work",
+                               "--out", "$RUNS/dumps/kitti2_val_v2.h5"), creates="$RUNS/dumps/kitti2_val_v2.h5")
 EVAL = ("matchers.training.evaluate",)
 SEEDED = ("--threads", "1", "--seed", "0")
 
@@ -152,8 +155,12 @@ def sections() -> list[Section]:
             KITTI2_DUMP, Step("amp", ("loc_pipeline.bench.amp", "--data", "$RUNS/dumps/kitti2_val.h5",
                                       "--every", "10", "--threads", "1"))), tables.render_amp, 8,
             needs=("../shared/data/train/kitti-2",)),
-        Section("dumps", "Bundled weights on dumps of the pipeline's features", (), tables.render_placeholder, 0,
-                note="no commands registered yet"),
+        Section("dumps", "Bundled weights on dumps of the pipeline's features", (
+            KITTI2_DUMP_V2,
+            evaluate("nn", "kitti2_val_v2.h5", PRUNERS, "--candidates", "nn"),
+            evaluate("ratio-mutual", "kitti2_val_v2.h5", ("lecot", "lecot:residual_or_logit", "oanet", "cne"),
+                     "--candidates", "ratio-mutual")), tables.render_evaluator_rows, 60,
+            needs=("../shared/data/train/kitti-2",)),
     ]
 
 
