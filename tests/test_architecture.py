@@ -4,6 +4,7 @@ excepted)."""
 from __future__ import annotations
 
 import ast
+import subprocess
 import sys
 from pathlib import Path
 
@@ -17,10 +18,15 @@ LONG_FUNCTIONS_ALLOWED = {"loc_pipeline/datasets/synthetic/render.py"}
 
 
 def test_import_layers_are_kept():
-    """import-linter's contracts of pyproject.toml: a lower layer never imports a higher one."""
-    from importlinter.cli import lint_imports
-    assert lint_imports(config_filename=str(ROOT / "pyproject.toml"), no_cache=True) == 0, \
-        "an import breaks a contract of [tool.importlinter] in pyproject.toml (run `lint-imports` for the details)"
+    """import-linter's contracts of pyproject.toml: a lower layer never imports a higher one.
+
+    It runs in a process of its own: import-linter configures logging with ``dictConfig``, which disables every
+    logger that exists, the project's included.
+    """
+    code = ("import sys; from importlinter.cli import lint_imports; "
+            f"sys.exit(lint_imports(config_filename={str(ROOT / 'pyproject.toml')!r}, no_cache=True))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert done.returncode == 0, f"an import breaks a contract of [tool.importlinter] in pyproject.toml:\n{done.stdout}"
 
 
 def strongly_connected(graph: dict[str, set[str]]) -> list[list[str]]:
