@@ -118,12 +118,17 @@ def batch_pairs(pairs: list[tuple[str, str]], cache: FeatureCache, intrinsics: d
 
 def matcher_identity(conf: dict) -> dict:
     """The matcher conf (``{'name': ..., **params}``) with its defaults filled in plus, for a pruner, the digest of
-    the weights it loads: what a matches file's name and provenance record, so that a changed default or new
-    weights never reuse old matches."""
+    the weights it loads and the candidate rule: what a matches file's name and provenance record, so that a
+    changed default, new weights or another candidate rule never reuse old matches. (The NN matcher's matches are
+    the same under every rule so far, so its files keep their names.)"""
+    from matchers.candidates import CANDIDATE_RULE
     from matchers.pruner import BUNDLED, weights_sha256
     params = {**matchers.get(conf["name"]).default_conf, **{k: v for k, v in conf.items() if k != "name"}}
-    digest = weights_sha256(conf["name"], params) if conf["name"] in BUNDLED else None
-    return {"name": conf["name"], **params, **({"weights_sha256": digest} if digest else {})}
+    if conf["name"] not in BUNDLED:
+        return {"name": conf["name"], **params}
+    digest = weights_sha256(conf["name"], params)
+    return {"name": conf["name"], **params, "candidates": CANDIDATE_RULE,
+            **({"weights_sha256": digest} if digest else {})}
 
 
 def matcher_tag(conf: dict) -> str:

@@ -18,6 +18,11 @@ from torch import Tensor
 from .protocol import RATIO_THRESHOLD
 
 
+CANDIDATE_RULE = "hloc-mutual-ratio-both-directions"
+"""Names the rule :func:`candidate_mask` applies. A pruner's matches file records it (``match.matcher_identity``),
+so matches made under an earlier rule (the ratio test of the first image only) are never taken for these."""
+
+
 @dataclass
 class Candidates:
     """The 1-NN of every keypoint of image 0 in image 1, with its side information; every field is (B, N0).

@@ -265,6 +265,18 @@ def test_matches_of_other_weights_are_never_reused(tmp_path):
     assert matcher_tag({"name": "lecot"}) != matcher_tag({"name": "lecot", "decision": "residual"})
 
 
+def test_pruner_matches_record_the_candidate_rule(monkeypatch):
+    """Matches a pruner made under another candidate rule get another file name, so they are never reused."""
+    import matchers.candidates
+    from loc_pipeline.match import matcher_identity, matcher_tag
+    assert matcher_identity({"name": "lecot"})["candidates"] == matchers.candidates.CANDIDATE_RULE
+    assert "candidates" not in matcher_identity({"name": "nearest_neighbor"})
+    before = matcher_tag({"name": "lecot"}), matcher_tag({"name": "nearest_neighbor"})
+    monkeypatch.setattr(matchers.candidates, "CANDIDATE_RULE", "another-rule")
+    assert matcher_tag({"name": "lecot"}) != before[0]
+    assert matcher_tag({"name": "nearest_neighbor"}) == before[1]
+
+
 def test_a_worker_with_other_weights_refuses_to_match(tmp_path):
     from loc_pipeline.match import check_weights
     from loc_pipeline.match import matcher_identity
