@@ -74,7 +74,7 @@ def test_no_import_cycle_between_modules():
     A package's ``__init__`` that re-exports its own modules is the package, not a cycle: the edges from a
     package to its own descendants are left out.
     """
-    graph = grimp.build_graph(*PACKAGES)
+    graph = grimp.build_graph(*PACKAGES, cache_dir=None)
     edges = {m: {t for t in graph.find_modules_directly_imported_by(m) if not t.startswith(m + ".")}
              for m in graph.modules}
     assert strongly_connected(edges) == []
