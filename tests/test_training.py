@@ -13,6 +13,7 @@ import torch
 from matchers.training import data as tdata
 from loc_pipeline import config, dump as tdump
 from matchers.nets.geometry import episym_np, essential_np
+from matchers.protocol import RATIO_THRESHOLD
 from matchers.training import metrics
 from matchers.training.train import check_resume_args, parse_args, train
 
@@ -270,7 +271,7 @@ def test_ratio_mutual_candidates_restrict_training_pairs(tiny_dump, tmp_path):
     assert 0 < keep.sum() < len(keep)
     kept = tdata.restrict(pair, keep)
     assert kept["xs"].shape == (1, int(keep.sum()), 4) and kept["ys"].shape == (int(keep.sum()), 1)
-    assert np.all(kept["ratios"] <= tdata.RATIO) and np.all(kept["mutuals"] > 0.5)
+    assert np.all(kept["ratios"] <= RATIO_THRESHOLD) and np.all(kept["mutuals"] > 0.5)
     np.testing.assert_array_equal(kept["xs"][0], pair["xs"].reshape(-1, 4)[keep])
     ds = tdata.CorrespondenceDataset(tiny_dump, candidates="ratio-mutual", min_corr=int(keep.sum()))
     assert 0 < len(ds) <= 8 and all(len(ds[i]["xs"]) >= keep.sum() for i in range(len(ds)))

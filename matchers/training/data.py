@@ -129,7 +129,6 @@ def read_pairs(path: str | Path) -> list[dict]:
 
 
 CANDIDATES = ("nn", "ratio-mutual", "union")
-RATIO = RATIO_THRESHOLD
 
 
 def _needs_ratios1(source) -> str:

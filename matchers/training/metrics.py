@@ -10,7 +10,6 @@ import numpy as np
 
 from matchers.protocol import GT_INLIER_THRESHOLD, RANSAC_THRESHOLD
 
-OBJ_GEOD_TH = GT_INLIER_THRESHOLD
 FAIL = (np.pi, np.pi / 2)
 THS = np.arange(7) * 5
 
