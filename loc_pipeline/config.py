@@ -82,6 +82,7 @@ REMOVED: dict[str, tuple[Any, str]] = {
     "retrieval.pca_whitening": (False, _PCA), "retrieval.pca_dim": (256, _PCA),
     "retrieval.dense": (False, _DENSE), "retrieval.dense_max_side": (640, _DENSE), "retrieval.dense_step": (8, _DENSE),
     "retrieval.dense_sizes": ([8, 12, 16], _DENSE), "retrieval.dense_pca_dim": (64, _DENSE),
+    "matcher.side_info": (False, "replaced by matcher.side, a list of cues: side_info true is side [ratio, mutual]"),
 }
 """Keys that configs held until they were measured no better (docs/results.md) and removed, with the value that
 was their default. A config that holds one at that value (an older manifest's, say) runs as it did; any other

@@ -4,11 +4,12 @@ candidates, so that a pruner is trained on what it is given at localization time
 Features are those of the extract stage (``loc_pipeline.extract``, the localization config's ``extract`` section
 unless ``--config``/``--set`` say otherwise), read from or written into a ``features.h5``. Candidates are every
 1-NN match of ``matchers.candidates.nearest_neighbors``, stored with their ratio (``ratios``), the ratio of the
-neighbour looking back (``ratios1``), the mutual flag and the cosine similarity (``sims``), so that any of the
-matcher's pre-filters can be applied to a stored dump. Coordinates are normalized as the pruners normalize them
+neighbour looking back (``ratios1``), the mutual flag, the cosine similarity (``sims``), the log scale ratio
+(``logscales``) and the orientation difference (``doris``, degrees), so that any of the matcher's pre-filters
+and side cues (``matchers.side``) can be applied to a stored dump. Coordinates are normalized as the pruners normalize them
 (``matchers.pruner.normalized_coordinates``: COLMAP pixel convention, keypoint + 0.5 − c over f); labels are the
 symmetric epipolar distances under the GT relative pose dR = R_j R_iᵀ, unit dt. Pairs are kept when their optical
-axes differ by less than ``--max-angle`` degrees, the baseline is non-zero and at least ``--min-inliers``
+axes differ by less than ``--max-angle`` degrees (and by at least ``--min-angle``), the baseline is non-zero and at least ``--min-inliers``
 candidates are GT inliers (a visibility proxy). Synthetic towns are first restricted to the pairs whose rendered
 covisible share (``scene.json``) is at least ``--min-overlap``: db-db and query-db pairs.
 
@@ -37,6 +38,7 @@ import torch
 from matchers.candidates import nearest_neighbors
 from matchers.nets.geometry import episym_np, skew_np
 from matchers.protocol import GT_INLIER_THRESHOLD
+from matchers.side import candidate_quantities
 from matchers.training.data import DUMP_FORMAT, write_pairs
 
 from . import config as config_mod, extract
@@ -92,6 +94,7 @@ class Settings:
     max_pairs: int | None = None
     night_fraction: float = 0.0
     night_seed: int = 0
+    min_angle: float = 0.0
     summary: dict = field(default_factory=dict)
 
 
@@ -242,6 +245,7 @@ def make_pair(a: View, b: View, fa: dict, fb: dict) -> dict | None:
         "ratios1": cand.ratio1[0].numpy(),
         "mutuals": cand.mutual[0].numpy().astype(np.float32),
         "sims": cand.similarity[0].numpy(),
+        **geometry_quantities(fa, fb, nn),
         "cx1s": [a.K[0, 2]],
         "cy1s": [a.K[1, 2]],
         "cx2s": [b.K[0, 2]],
@@ -251,13 +255,25 @@ def make_pair(a: View, b: View, fa: dict, fb: dict) -> dict | None:
     }
 
 
+def geometry_quantities(fa: dict, fb: dict, nn: np.ndarray) -> dict:
+    """Each candidate's ``logscales`` (log s1 / s0) and ``doris`` (o1 − o0 in degrees, in [0, 360)), as
+    :func:`matchers.side.candidate_quantities` defines them, where both images' features have scales and
+    orientations (the extract stages write them); empty otherwise."""
+    if any(k not in f for f in (fa, fb) for k in ("scales", "oris")):
+        return {}
+    q = candidate_quantities(torch.zeros(len(nn)), torch.zeros(len(nn)),
+                             torch.as_tensor(fa["scales"]), torch.as_tensor(fb["scales"])[nn],
+                             torch.as_tensor(fa["oris"]), torch.as_tensor(fb["oris"])[nn])
+    return {"logscales": q["log_scale"].numpy(), "doris": q["ori_diff"].numpy()}
+
+
 def select_pairs(source: Source, s: Settings, rng: np.random.Generator) -> tuple[list[tuple[int, int]], np.ndarray]:
     """The source's candidate pairs that pass the angle and baseline tests (a random ``max_pairs`` of them), and
     which of them see their second image night-like (a share ``night_fraction``, drawn from ``rng``)."""
     views = source.views
     candidates = source.pairs if source.pairs is not None else list(itertools.permutations(range(len(views)), 2))
     cand = [(i, j) for i, j in candidates
-            if axis_angle_deg(views[i], views[j]) < s.max_angle and relative_pose(views[i], views[j])[2] > 1e-5]
+            if s.min_angle <= axis_angle_deg(views[i], views[j]) < s.max_angle and relative_pose(views[i], views[j])[2] > 1e-5]
     if s.max_pairs is not None and len(cand) > s.max_pairs:
         cand = [cand[k] for k in sorted(rng.permutation(len(cand))[:s.max_pairs])]
     night = rng.uniform(size=len(cand)) < s.night_fraction if s.night_fraction > 0 else np.zeros(len(cand), bool)
@@ -320,8 +336,11 @@ def dump_source(source: Source, s: Settings, rng: np.random.Generator) -> list[d
 
 
 def as_arrays(feats: dict) -> dict:
-    """A ``match.FeatureCache`` entry as the numpy ``keypoints`` (N, 2) and ``descriptors`` (D, N) of one image."""
-    return {"keypoints": feats["keypoints"][0].numpy(), "descriptors": feats["descriptors"][0].numpy()}
+    """A ``match.FeatureCache`` entry as the numpy ``keypoints`` (N, 2), ``descriptors`` (D, N) and, where
+    stored, ``scales``/``oris`` (N,) of one image."""
+    out = {"keypoints": feats["keypoints"][0].numpy(), "descriptors": feats["descriptors"][0].numpy()}
+    out.update({k: feats[k][0].numpy() for k in ("scales", "oris") if k in feats})
+    return out
 
 
 def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
@@ -435,6 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", type=Path, default=None,
                    help="one source only: its features.h5 (read, completed through the extract stage if needed)")
     p.add_argument("--max-angle", type=float, default=60.0)
+    p.add_argument("--min-angle", type=float, default=0.0,
+                   help="keep only pairs whose optical axes differ by at least this many degrees (wide baselines)")
     p.add_argument("--min-inliers", type=int, default=15)
     p.add_argument("--max-pairs", type=int, default=None, help="per scene, random subset")
     p.add_argument("--min-overlap", type=float, default=0.3,
@@ -515,7 +536,7 @@ def main(argv=None) -> int:
             if a.features is not None and len(sources) != 1:
                 p.error(f"--features names one file, but the command gives {len(sources)} sources")
             settings = Settings(extract_conf(conf), work, conf["extract"]["backend"], conf["device"], a.features,
-                                a.max_angle, a.min_inliers, a.max_pairs, a.night_fraction, a.night_seed)
+                                a.max_angle, a.min_inliers, a.max_pairs, a.night_fraction, a.night_seed, a.min_angle)
             pairs = [rec for source in sources for rec in dump_source(source, settings, rng)]
     if not pairs:
         print("no pair passed the selection", file=sys.stderr)

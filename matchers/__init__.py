@@ -13,7 +13,7 @@ import types
 
 from .base import BaseModel, ConfigError
 
-_NOT_MATCHERS = {"base", "candidates", "nets", "protocol", "pruner", "training", "weights"}
+_NOT_MATCHERS = {"base", "candidates", "nets", "protocol", "pruner", "side", "training", "weights"}
 
 
 def available() -> list[str]:

@@ -12,12 +12,12 @@ class CNe(PrunerMatcher):
     default_conf = {**PRUNER_CONF, "inlier_threshold": 0.0}
     weights_name = "cne"
 
-    def build_net(self, conf):
-        return CNeNet()
+    def build_net(self, conf, side_channels):
+        return CNeNet(side_channels=side_channels)
 
-    def load_net(self, path, conf):
+    def load_net(self, path, conf, side_channels):
         state, source = read_checkpoint(path)
-        net = CNeNet()
+        net = CNeNet(side_channels=side_channels)
         load_strict(net, state, source)
         return net
 

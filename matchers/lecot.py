@@ -6,7 +6,7 @@ import torch
 from .base import ConfigError
 from .nets import LeCoTNet
 from .protocol import GT_INLIER_THRESHOLD
-from .pruner import PRUNER_CONF, PrunerMatcher
+from .pruner import PRUNER_CONF, PrunerMatcher, checked_sides
 
 
 DECISIONS = ("residual", "logit", "residual_or_logit")
@@ -32,11 +32,11 @@ class LeCoT(PrunerMatcher):
             raise ConfigError(f"lecot.decision must be one of {', '.join(DECISIONS)}, got {conf['decision']!r}")
         super()._init(conf)
 
-    def build_net(self, conf):
-        return LeCoTNet()
+    def build_net(self, conf, side_channels):
+        return LeCoTNet(side_channels=side_channels)
 
-    def load_net(self, path, conf):
-        return LeCoTNet.load_official(path)
+    def load_net(self, path, conf, side_channels):
+        return checked_sides(LeCoTNet.load_official(path), side_channels, path)
 
     def decide(self, out):
         thr = self.conf["inlier_threshold"]

@@ -4,27 +4,39 @@ from __future__ import annotations
 import torch
 
 from .nets import OANetNet
-from .pruner import PRUNER_CONF, PrunerMatcher
+from .nets._checkpoint import read_checkpoint
+from .pruner import PRUNER_CONF, PrunerMatcher, checked_sides
+
+OFFICIAL_SIDE = ("ratio", "mutual")
+"""The cues of OANet's official side-information mode, in its channel order."""
+
+
+def official_side_channels(path) -> int:
+    """Side channels of an OANet checkpoint, read from its first conv."""
+    state, _ = read_checkpoint(path)
+    first = state.get("weights_init.conv1.weight")
+    return int(first.shape[1]) - 4 if first is not None else 0
 
 
 class OANet(PrunerMatcher):
-    """``side_info: true`` feeds Lowe's ratio and the mutual flag as two extra channels (OANet's mode 2)."""
+    """``side: [ratio, mutual]`` is OANet's official side information (``use_ratio=2, use_mutual=2``), the layout
+    of its side-information checkpoints; a file that records no ``meta.side`` but has two side channels is
+    read as that."""
 
-    default_conf = {**PRUNER_CONF, "inlier_threshold": 0.0, "side_info": False}
+    default_conf = {**PRUNER_CONF, "inlier_threshold": 0.0}
     weights_name = "oanet"
 
-    def build_net(self, conf):
-        return OANetNet(side_channels=2 if conf["side_info"] else 0)
+    def resolve_side(self, conf, path):
+        side = super().resolve_side(conf, path)
+        if conf["side"] is None and not side and path is not None and official_side_channels(path) == 2:
+            return OFFICIAL_SIDE
+        return side
 
-    def load_net(self, path, conf):
-        return OANetNet.load_official(path, side_channels=2 if conf["side_info"] else 0)
+    def build_net(self, conf, side_channels):
+        return OANetNet(side_channels=side_channels)
 
-    def net_inputs(self, xs, ratio, mutual):
-        if not self.conf["side_info"]:
-            return {"xs": xs}
-        if ratio is None or mutual is None:
-            raise ValueError("oanet.side_info: true needs each correspondence's ratio and mutual flag")
-        return {"xs": xs, "sides": torch.stack([ratio, mutual.float()], dim=-1)}
+    def load_net(self, path, conf, side_channels):
+        return checked_sides(OANetNet.load_official(path), side_channels, path)
 
     def decide(self, out):
         logits = out["logits"][-1].float()

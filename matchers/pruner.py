@@ -28,7 +28,9 @@ import torch
 from .base import BaseModel, ConfigError, UserError
 from .candidates import Candidates, candidate_mask, nearest_neighbors
 from .nets.geometry import normalize_keypoints, pseudo_intrinsics
-from .protocol import RANSAC_THRESHOLD, RATIO_THRESHOLD
+from .nets._checkpoint import read_meta
+from .protocol import RANSAC_THRESHOLD, RATIO_THRESHOLD, WIDE_RATIO_THRESHOLD
+from .side import candidate_quantities, check_side, needs_geometry, num_channels, side_channels
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -40,12 +42,15 @@ PRUNER_CONF = {
     "ransac": None,
     "ransac_threshold": RANSAC_THRESHOLD,
     "amp": False,
+    "side": None,
 }
+"""``side``: the side cues fed to the network (``matchers.side``), e.g. ``[ratio, mutual]``; null takes those the
+weights file records (``meta.side``), none for a file that records none."""
 
 BUNDLED = {
-    "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth"},
-    "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth"},
-    "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth"},
+    "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth", "wide": "lecot.pth"},
+    "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth", "wide": "oanet_1nn.pth"},
+    "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth", "wide": "cne_1nn.pth"},
 }
 """The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given a
 pre-filtered set (the localization default), ``nn`` where it sees every 1-NN match (the papers). A network whose
@@ -53,12 +58,18 @@ weights won on both (model cards in ``matchers/weights/``) has one file for both
 
 
 def candidate_kind(conf: dict) -> str:
-    """``ratio-mutual`` when the conf pre-filters the candidates (ratio test or mutual check), else ``nn``."""
-    return "ratio-mutual" if conf.get("ratio_threshold") or conf.get("do_mutual_check") else "nn"
+    """The kind of candidates a conf gives the network: ``nn`` (every 1-NN match), ``wide`` (the ratio test at
+    ``WIDE_RATIO_THRESHOLD`` or looser, no mutual check) or ``ratio-mutual`` (any other pre-filter)."""
+    ratio, mutual = conf.get("ratio_threshold"), conf.get("do_mutual_check")
+    if not ratio and not mutual:
+        return "nn"
+    if ratio and ratio >= WIDE_RATIO_THRESHOLD and not mutual:
+        return "wide"
+    return "ratio-mutual"
 
 
 def bundled_weights(name: str, candidates: str = "ratio-mutual") -> Path:
-    """Path of the bundled weights of ``name`` selected for ``candidates`` (``ratio-mutual`` or ``nn``)."""
+    """Path of the bundled weights of ``name`` selected for ``candidates`` (``ratio-mutual``, ``nn``, ``wide``)."""
     return WEIGHTS_DIR / BUNDLED[name][candidates]
 
 
@@ -91,6 +102,21 @@ def weights_sha256(name: str, conf: dict) -> str | None:
 
 PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none"}
 """The candidate settings of the pruners' papers (every 1-NN match), as opposed to the localization default."""
+
+WIDE_PROTOCOL = {"ratio_threshold": WIDE_RATIO_THRESHOLD, "do_mutual_check": False}
+"""The wide candidates: every 1-NN match up to the loose ratio, for a network that sees side information."""
+
+
+class SideMismatchError(UserError, ValueError):
+    """A weights file has another number of side-information channels than the conf's ``side`` cues need."""
+
+
+def checked_sides(net: torch.nn.Module, side_channels: int, path) -> torch.nn.Module:
+    """``net`` as loaded from ``path`` if its side channels are those the conf's cues need, else a clear error."""
+    if net.side_channels != side_channels:
+        raise SideMismatchError(f"{path} has {net.side_channels} side-information channels, the conf's side cues "
+                                f"need {side_channels}: set 'side' to the cues the weights were trained with")
+    return net
 
 
 class MissingWeightsError(UserError, FileNotFoundError):
@@ -154,18 +180,27 @@ class PrunerMatcher(BaseModel):
             raise ConfigError(f"{self.weights_name}.small_input must be 'none' or 'nn', got {conf['small_input']!r}")
         if conf["ransac"] not in (None, "opencv", "pycolmap"):
             raise ConfigError(f"{self.weights_name}.ransac must be null, 'opencv' or 'pycolmap', got {conf['ransac']!r}")
-        self.net = self.build_net(conf)
-        weights = conf["weights"]
-        if weights == "random":
-            return
         path = resolve_weights(self.weights_name, conf)
-        if not path.exists():
+        if path is not None and not path.exists():
             raise MissingWeightsError(
                 f"{self.weights_name}: no weights at {path}; set '{self.weights_name}.weights' to a checkpoint "
                 "(bundled, an official model_best.pth, or one from matchers.training.train) — or to 'random' "
                 "to run untrained on purpose")
-        self.net = self.load_net(path, conf).eval()
+        self.side = self.resolve_side(conf, path)
+        if needs_geometry(self.side):
+            self.required_inputs += ["scales0", "scales1", "oris0", "oris1"]
+        if path is None:
+            self.net = self.build_net(conf, num_channels(self.side))
+            return
+        self.net = self.load_net(path, conf, num_channels(self.side)).eval()
         self.weights_path = str(path)
+
+    def resolve_side(self, conf: dict, path: Path | None) -> tuple[str, ...]:
+        """The side cues: the conf's, else those the weights file records, else none."""
+        if conf["side"] is not None:
+            return check_side(conf["side"], f"{self.weights_name}.side")
+        recorded = read_meta(path).get("side") if path is not None else None
+        return check_side(recorded or (), f"{path}: meta.side")
 
     @classmethod
     def around(cls, net: torch.nn.Module, conf: dict | None = None) -> "PrunerMatcher":
@@ -176,14 +211,11 @@ class PrunerMatcher(BaseModel):
         model.net = net
         return model
 
-    def build_net(self, conf):
+    def build_net(self, conf, side_channels: int):
         raise NotImplementedError
 
-    def load_net(self, path: Path, conf):
+    def load_net(self, path: Path, conf, side_channels: int):
         raise NotImplementedError
-
-    def net_inputs(self, xs, ratio, mutual) -> dict:
-        return {"xs": xs}
 
     def decide(self, out: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """(inlier mask (B, N), confidence in [0, 1] (B, N)) from the network outputs."""
@@ -198,15 +230,17 @@ class PrunerMatcher(BaseModel):
         return candidate_mask(candidates, self.conf["ratio_threshold"], None, self.conf["do_mutual_check"])
 
     @torch.no_grad()
-    def prune(self, xs: torch.Tensor, ratio: torch.Tensor | None = None,
-              mutual: torch.Tensor | None = None) -> Pruned:
-        """The decision on correspondences ``xs`` (B, 1, N, 4) in calibrated coordinates, with their candidates'
-        ratio and mutual flag (B, N) as side information: network, :meth:`decide`, optional RANSAC post-step.
+    def prune(self, xs: torch.Tensor, quantities: dict[str, torch.Tensor] | None = None) -> Pruned:
+        """The decision on correspondences ``xs`` (B, 1, N, 4) in calibrated coordinates: network, :meth:`decide`,
+        optional RANSAC post-step. ``quantities`` are the candidates' (B, N) ``ratio``, ``mutual``, ``log_scale``,
+        ``ori_diff`` (:func:`matchers.side.candidate_quantities`), of which the network's side cues need some.
 
         N must be at least ``self.net.min_points``.
         """
+        sides = side_channels(self.side, quantities or {})
+        inputs = {"xs": xs.float()} if sides is None else {"xs": xs.float(), "sides": sides.to(xs.device)}
         with torch.autocast(xs.device.type, dtype=torch.bfloat16, enabled=self.conf["amp"]):
-            out = self.net(**self.net_inputs(xs.float(), ratio, mutual))
+            out = self.net(**inputs)
         inliers, confidence = self.decide(out)
         if self.conf["ransac"]:
             inliers = torch.stack([self._ransac(xs[g, 0], inlier) for g, inlier in enumerate(inliers)])
@@ -223,6 +257,15 @@ class PrunerMatcher(BaseModel):
         kept[sel[torch.from_numpy(ok).to(sel.device)]] = True
         return kept
 
+    def quantities(self, data: dict, cands: Candidates) -> dict[str, torch.Tensor]:
+        """The side quantities (B, N0) of every candidate; the scale and orientation ones where the cues need
+        them (from the features' ``scales``/``oris``)."""
+        if not needs_geometry(self.side):
+            return candidate_quantities(cands.ratio0, cands.mutual)
+        nn = cands.matches0
+        return candidate_quantities(cands.ratio0, cands.mutual, data["scales0"], torch.gather(data["scales1"], 1, nn),
+                                    data["oris0"], torch.gather(data["oris1"], 1, nn))
+
     def _forward(self, data):
         d0, d1 = data["descriptors0"], data["descriptors1"]
         b, n0, n1 = d0.shape[0], d0.shape[-1], d1.shape[-1]
@@ -233,7 +276,8 @@ class PrunerMatcher(BaseModel):
         if n0 == 0 or n1 == 0:
             return result
         cands = nearest_neighbors(d0, d1)
-        keep, nn, ratio, mutual = self.given(cands), cands.matches0, cands.ratio0, cands.mutual
+        keep, nn = self.given(cands), cands.matches0
+        quantities = self.quantities(data, cands)
         x0, norm = normalized_coordinates(data, "0")
         x1, _ = normalized_coordinates(data, "1")
         result["normalization"] = norm
@@ -248,8 +292,8 @@ class PrunerMatcher(BaseModel):
                 scores0[k, idx] = 0.5
         for group in groups.values():
             xs = torch.stack([torch.cat([x0[k, idx], x1[k, j]], dim=-1) for k, idx, j in group])[:, None]
-            pruned = self.prune(xs.float(), torch.stack([ratio[k, idx] for k, idx, _ in group]),
-                                torch.stack([mutual[k, idx] for k, idx, _ in group]))
+            pruned = self.prune(xs.float(), {key: torch.stack([q[k, idx] for k, idx, _ in group])
+                                             for key, q in quantities.items()})
             for g, (k, idx, j) in enumerate(group):
                 inlier, confidence = pruned.inliers[g], pruned.confidence[g]
                 matches0[k, idx[inlier]] = j[inlier]

@@ -129,7 +129,7 @@ MATCHER = {
                                   "inlier_threshold": 1e-4}),
     "sift_lecot_paper.yaml": ("lecot-paper", {"name": "lecot", **PAPER, "decision": "residual",
                                               "inlier_threshold": 1e-4}),
-    "sift_oanet.yaml": ("oanet", {"name": "oanet", **PRUNER, "side_info": False, "inlier_threshold": 0.0}),
+    "sift_oanet.yaml": ("oanet", {"name": "oanet", **PRUNER, "inlier_threshold": 0.0}),
     "sift_cne.yaml": ("cne", {"name": "cne", **PRUNER, "inlier_threshold": 0.0}),
 }
 """Each Aachen config's matcher section as it was written before, and the preset it equals."""
@@ -157,7 +157,9 @@ def test_shipped_configs_are_valid():
 
 def test_removed_keys_at_their_former_default_load_others_are_refused(tmp_path):
     old = config.load()
-    old["retrieval"].update({dotted.split(".")[1]: default for dotted, (default, _) in config.REMOVED.items()})
+    for dotted, (default, _) in config.REMOVED.items():
+        section, key = dotted.split(".")
+        old[section][key] = default
     assert "dense" in old["retrieval"] and "pca_whitening" in old["retrieval"]
     assert config.validate(old) == config.load(), "an older manifest's resolved config still loads"
     assert config.load(None, ["retrieval.pca_dim=256", "retrieval.dense=false"]) == config.load()

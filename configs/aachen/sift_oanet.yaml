@@ -8,6 +8,5 @@ matcher:
   ratio_threshold: 0.8
   do_mutual_check: true
   small_input: nn
-  side_info: false
   inlier_threshold: 0.0     # logit > 0
   ransac: null

@@ -169,7 +169,7 @@ def lecot_stages(model, pair: PairData) -> dict:
     x1, _ = normalized_coordinates(data, "1")
     sel = torch.from_numpy(cand[given])
     xs = torch.cat([x0[0, sel[:, 0]], x1[0, sel[:, 1]]], -1)[None, None]
-    pruned = model.prune(xs, found.ratio0[:, given], found.mutual[:, given])
+    pruned = model.prune(xs, {k: v[:, given] for k, v in model.quantities(data, found).items()})
     masks = [over_all(idx[0].numpy()) for idx in pruned.outputs["indices"]]
     final = over_all(np.nonzero(pruned.inliers[0].numpy())[0])
     return {"candidates": cand, "masks": [over_all(np.arange(n)), *masks, final],

@@ -76,6 +76,22 @@ def read_checkpoint(
     return dict(state), source
 
 
+def read_meta(path: str | os.PathLike) -> dict:
+    """The ``meta`` dict a weights file records (an exported file's, or a training checkpoint's ``side``); empty
+    for a file that records none."""
+    try:
+        with torch.serialization.safe_globals(_safe_numpy_globals()):
+            obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError):
+        return {}
+    if not isinstance(obj, Mapping):
+        return {}
+    meta = dict(obj.get("meta") or {})
+    if "side" in obj and "side" not in meta:
+        meta["side"] = obj["side"]
+    return meta
+
+
 def load_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str) -> None:
     """``load_state_dict(strict=True)`` with an error naming missing/unexpected/mis-shaped keys."""
     expected = model.state_dict()

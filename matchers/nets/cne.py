@@ -16,6 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from .geometry import episym, weighted_eight_point
+from .inputs import with_sides
 
 __all__ = ["CNeNet"]
 
@@ -60,20 +61,22 @@ class CNeNet(nn.Module):
 
     min_points = 8
 
-    def __init__(self, depth: int = 12, channels: int = 128):
+    def __init__(self, depth: int = 12, channels: int = 128, side_channels: int = 0):
         super().__init__()
-        self.hidden_input = _conv(4, channels)
+        self.side_channels = side_channels
+        self.hidden_input = _conv(4 + side_channels, channels)
         self.blocks = nn.ModuleList([CNeBlock(channels) for _ in range(depth)])
         self.output = _conv(channels, 1)
 
-    def forward(self, xs: Tensor) -> dict[str, Any]:
-        """xs (B, 1, N, 4) -> ``logits`` [(B,N)], ``essential`` (B,3,3), ``residuals`` (B,N)."""
+    def forward(self, xs: Tensor, sides: Tensor | None = None) -> dict[str, Any]:
+        """xs (B, 1, N, 4), ``sides`` (B, N, S) iff ``side_channels`` = S > 0 (the project's extension, as for
+        LeCoT) -> ``logits`` [(B,N)], ``essential`` (B,3,3), ``residuals`` (B,N)."""
         if xs.dim() != 4 or xs.shape[1] != 1 or xs.shape[3] != 4:
             raise ValueError(f"xs must be (B, 1, N, 4), got {tuple(xs.shape)}")
         n = xs.shape[2]
         if n < self.min_points:
             raise ValueError(f"CNeNet needs at least {self.min_points} correspondences, got {n}")
-        h = self.hidden_input(xs.transpose(1, 3))
+        h = self.hidden_input(with_sides(xs, sides, self.side_channels).transpose(1, 3))
         for block in self.blocks:
             h = block(h)
         logits = self.output(h)[:, 0, :, 0]

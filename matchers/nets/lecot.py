@@ -19,6 +19,7 @@ from torch import Tensor, nn
 
 from ._checkpoint import load_strict, read_checkpoint
 from .geometry import episym, weighted_eight_point
+from .inputs import with_sides
 
 __all__ = ["LeCoTNet", "clnet_eight_point_weights"]
 
@@ -162,11 +163,12 @@ class TransM(nn.Module):
 class LeCoTBlock(nn.Module):
     """One pruning module (official ``LeCoT_Block``): embed, 2+3 TransM, two scorers, keep ``int(N*sr)``."""
 
-    def __init__(self, initial: bool, predict: bool, channels: int = 128, sampling_rate: float = 0.5):
+    def __init__(self, initial: bool, predict: bool, channels: int = 128, sampling_rate: float = 0.5,
+                 side_channels: int = 0):
         super().__init__()
         self.predict = predict
         self.sr = sampling_rate
-        in_channels = 4 if initial else 6
+        in_channels = 4 + side_channels if initial else 6
         self.conv = nn.Sequential(
             nn.Conv2d(in_channels, channels, 1), nn.BatchNorm2d(channels), nn.ReLU(inplace=True)
         )
@@ -217,22 +219,27 @@ class LeCoTNet(nn.Module):
     """LeCoT correspondence pruner: N -> int(N/2) -> int(N/4) survivors, then a weighted eight-point.
 
     Input ``xs`` (B, 1, N, 4) calibrated ``[x1, y1, x2, y2]``. Inliers are decided afterwards on all
-    N correspondences from ``residuals`` (official test: ``residuals < 1e-4``).
+    N correspondences from ``residuals`` (official test: ``residuals < 1e-4``). ``side_channels`` > 0 adds
+    side information (``matchers.side``) as extra input channels of the first block's embedding only: the
+    project's extension, not in the official code (``docs/nets.md``).
     """
 
     min_points = 32
 
-    def __init__(self, sampling_rate: float = 0.5, channels: int = 128):
+    def __init__(self, sampling_rate: float = 0.5, channels: int = 128, side_channels: int = 0):
         super().__init__()
-        self.LeCoT_0 = LeCoTBlock(initial=True, predict=False, channels=channels, sampling_rate=sampling_rate)
+        self.side_channels = side_channels
+        self.LeCoT_0 = LeCoTBlock(initial=True, predict=False, channels=channels, sampling_rate=sampling_rate,
+                                  side_channels=side_channels)
         self.LeCoT_1 = LeCoTBlock(initial=False, predict=True, channels=channels, sampling_rate=sampling_rate)
 
-    def forward(self, xs: Tensor, ys: Tensor | None = None) -> dict[str, Any]:
+    def forward(self, xs: Tensor, ys: Tensor | None = None, sides: Tensor | None = None) -> dict[str, Any]:
         """Run both pruning modules.
 
         Args:
             xs: (B, 1, N, 4) correspondences, N >= ``min_points``.
             ys: optional (B, N) ground-truth epipolar distances; pruned alongside for the loss.
+            sides: (B, N, S) side information, required iff the net has S = ``side_channels`` > 0.
 
         Returns:
             dict with ``logits`` [w0 (B,N), w1 (B,N), w0' (B,N/2), w1' (B,N/2), w2 (B,N/4)],
@@ -251,7 +258,7 @@ class LeCoTNet(nn.Module):
         if ys is not None and ys.shape != (b, n):
             raise ValueError(f"ys must be (B, N) = {(b, n)}, got {tuple(ys.shape)}")
 
-        s0 = self.LeCoT_0(xs)
+        s0 = self.LeCoT_0(with_sides(xs, sides, self.side_channels))
         side = torch.stack(
             [torch.relu(torch.tanh(s0["w0_ds"])), torch.relu(torch.tanh(s0["w1_ds"]))], dim=-1
         ).detach()
@@ -285,9 +292,11 @@ class LeCoTNet(nn.Module):
     ) -> "LeCoTNet":
         """Build the net from an official checkpoint (path, ``{'state_dict': ...}`` or bare state_dict).
 
-        The ``module.`` prefix is stripped; keys and shapes are checked strictly. Returned in eval mode.
+        The ``module.`` prefix is stripped; keys and shapes are checked strictly; ``side_channels`` is read
+        from the first embedding. Returned in eval mode.
         """
         state, source = read_checkpoint(path_or_state, map_location, trusted)
-        net = cls()
+        first = state.get("LeCoT_0.conv.0.weight")
+        net = cls(side_channels=int(first.shape[1]) - 4 if first is not None else 0)
         load_strict(net, state, source)
         return net.eval()

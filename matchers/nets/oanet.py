@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from ._checkpoint import load_strict, read_checkpoint
 from .geometry import episym, weighted_eight_point
+from .inputs import with_sides
 
 __all__ = ["OANetNet"]
 
@@ -151,7 +152,7 @@ class OANetNet(nn.Module):
 
         Args:
             xs: (B, 1, N, 4) calibrated correspondences, N >= ``min_points``.
-            sides: (B, N, S) side information (ratio, mutual flag), required iff S > 0.
+            sides: (B, N, S) side information (``matchers.side``; official: ratio, mutual flag), required iff S > 0.
 
         Returns:
             dict with ``logits`` [per stage (B,N)], ``essential`` (B,3,3) of the last stage,
@@ -162,14 +163,7 @@ class OANetNet(nn.Module):
         b, _, n, _ = xs.shape
         if n < self.min_points:
             raise ValueError(f"OANetNet needs at least {self.min_points} correspondences, got {n}")
-        inp = xs.transpose(1, 3)
-        if self.side_channels > 0:
-            if sides is None or sides.shape != (b, n, self.side_channels):
-                got = None if sides is None else tuple(sides.shape)
-                raise ValueError(f"sides must be (B, N, {self.side_channels}), got {got}")
-            inp = torch.cat([inp, sides.transpose(1, 2).unsqueeze(3)], dim=1)
-        elif sides is not None:
-            raise ValueError("this OANetNet was built with side_channels=0 but sides were given")
+        inp = with_sides(xs, sides, self.side_channels).transpose(1, 3)
 
         logits, e_hat, residual = self.weights_init(inp, xs)
         all_logits, all_e = [logits], [e_hat]

@@ -2,8 +2,9 @@
 
 The layout is the one CNe/OANet/CLNet/LeCoT share (spec §6): top-level groups ``xs, ys, Rs, ts, ratios, mutuals,
 cx1s, cy1s, cx2s, cy2s, f1s, f2s``, each holding one float32 dataset per pair named ``"0", "1", ...``. Dumps of
-format 2 add ``ratios1`` (the 1-NN's own ratio looking back into image 0) and ``sims`` (cosine similarity), and
-say in the file's attributes how they were made (:func:`read_attrs`).
+format 2 add ``ratios1`` (the 1-NN's own ratio looking back into image 0) and ``sims`` (cosine similarity), format 3
+``logscales`` and ``doris`` (the candidates' log scale ratio and orientation difference), and each says in the
+file's attributes how it was made (:func:`read_attrs`).
 """
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ import torch
 
 from matchers.candidates import stored_candidate_mask
 from matchers.nets.geometry import essential_np
-from matchers.protocol import RATIO_THRESHOLD
+from matchers.protocol import RATIO_THRESHOLD, WIDE_RATIO_THRESHOLD
+from matchers.side import CUE_INPUTS, check_side, side_channels
 
 KEYS = ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
 SHAPES = {
@@ -36,14 +38,17 @@ SHAPES = {
     "f2s": lambda n: (1, 2),
     "ratios1": lambda n: (n,),
     "sims": lambda n: (n,),
+    "logscales": lambda n: (n,),
+    "doris": lambda n: (n,),
 }
-OPTIONAL_KEYS = ("ratios1", "sims")
+OPTIONAL_KEYS = ("ratios1", "sims", "logscales", "doris")
 """Per-correspondence groups a dump may hold besides ``KEYS``; a file holds each for every pair or for none."""
 
-DUMP_FORMAT = 2
+DUMP_FORMAT = 3
 """What a dump's ``dump_format`` attribute says. 1 (files without the attribute): the dump's own SIFT-2000 with raw
 descriptors and its own 1-NN, no ``ratios1``. 2: the localization pipeline's features (its ``extract`` conf in the
-``extract`` attribute) and candidates (``matchers.candidates.nearest_neighbors``), with ``ratios1`` and ``sims``."""
+``extract`` attribute) and candidates (``matchers.candidates.nearest_neighbors``), with ``ratios1`` and ``sims``.
+3: as 2, plus ``logscales`` and ``doris`` (the scale and orientation cues of ``matchers.side``)."""
 
 
 def _check_pair(pair: dict, keys: Sequence[str]) -> dict:
@@ -128,7 +133,31 @@ def read_pairs(path: str | Path) -> list[dict]:
         return [read_pair(f, i) for i in range(len(f["xs"]))]
 
 
-CANDIDATES = ("nn", "ratio-mutual", "union")
+CANDIDATES = ("nn", "ratio-mutual", "union", "wide")
+
+PAIR_QUANTITIES = {"ratio": "ratios", "mutual": "mutuals", "log_scale": "logscales", "ori_diff": "doris"}
+"""Which dump group holds each side quantity of :func:`matchers.side.candidate_quantities`."""
+
+
+def pair_quantities(pair: dict, idx: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """The side quantities (N,) a dump pair holds, at correspondences ``idx`` (all by default)."""
+    out = {}
+    for key, group in PAIR_QUANTITIES.items():
+        if group in pair:
+            value = np.asarray(pair[group], np.float32).reshape(-1)
+            out[key] = torch.from_numpy(value if idx is None else value[idx])
+    return out
+
+
+def check_side_data(path: str | Path, side) -> None:
+    """Refuse, naming the file, a dump without the groups the side cues ``side`` need (format 3 for the scale and
+    orientation cues)."""
+    needed = {PAIR_QUANTITIES[CUE_INPUTS[name]] for name in check_side(side)}
+    with h5py.File(path, "r") as f:
+        missing = sorted(g for g in needed if g not in f or len(f[g]) != len(f["xs"]))
+    if missing:
+        raise ValueError(f"{path} has no {', '.join(missing)}, which the side cues {list(side)} need: "
+                         "re-dump it with python -m loc_pipeline.dump (format 3)")
 
 
 def _needs_ratios1(source) -> str:
@@ -159,6 +188,8 @@ def candidate_mask(pair: dict, candidates: str = "nn") -> np.ndarray:
         if "ratios1" not in pair:
             raise ValueError(_needs_ratios1("this dump pair"))
         return stored_candidate_mask(pair["ratios"], pair["mutuals"], pair["ratios1"], RATIO_THRESHOLD, True)
+    if candidates == "wide":
+        return stored_candidate_mask(pair["ratios"], pair["mutuals"], None, WIDE_RATIO_THRESHOLD, False)
     raise ValueError(f"candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
 
 
@@ -198,10 +229,12 @@ class CorrespondenceDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, path: str | Path, virtual: bool = True, max_pairs: int | None = None,
-                 candidates: str = "nn", min_corr: int = 0):
+                 candidates: str = "nn", min_corr: int = 0, side=()):
         self.path = Path(path)
+        self.side = check_side(side)
         if candidates == "ratio-mutual":
             check_candidates(self.path, candidates)
+        check_side_data(self.path, self.side)
         self.pairs = read_pairs(self.path)
         if max_pairs is not None:
             self.pairs = self.pairs[:max_pairs]
@@ -221,8 +254,9 @@ class CorrespondenceDataset(torch.utils.data.Dataset):
             "ys": p["ys"].reshape(-1),
             "R": p["Rs"].reshape(3, 3),
             "t": p["ts"].reshape(3),
-            "sides": np.stack([p["ratios"].reshape(-1), p["mutuals"].reshape(-1)], 1),
         }
+        sides = side_channels(self.side, pair_quantities(p))
+        item["sides"] = np.zeros((len(xs), 0), np.float32) if sides is None else sides.numpy()
         if self.virtual:
             item["virt"] = virtual_correspondences(essential_np(item["R"], item["t"]))
         return item

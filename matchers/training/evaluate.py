@@ -27,13 +27,13 @@ import torch
 import matchers
 from matchers.candidates import stored_candidate_mask
 from matchers.protocol import GT_INLIER_THRESHOLD, RATIO_THRESHOLD
-from matchers.pruner import PAPER_PROTOCOL, PrunerMatcher
+from matchers.pruner import PAPER_PROTOCOL, WIDE_PROTOCOL, PrunerMatcher
 
 from . import metrics
-from .data import CANDIDATES, candidate_mask, check_candidates, read_pairs
+from .data import CANDIDATES, candidate_mask, check_candidates, pair_quantities, read_pairs
 
 MODELS = ("lecot", "oanet", "cne")
-CANDIDATE_CONF = {"ratio-mutual": {}, "nn": PAPER_PROTOCOL, "union": PAPER_PROTOCOL}
+CANDIDATE_CONF = {"ratio-mutual": {}, "nn": PAPER_PROTOCOL, "union": PAPER_PROTOCOL, "wide": WIDE_PROTOCOL}
 """The matcher's candidate settings for each ``--candidates``: they select the bundled weights trained on such
 candidates (the candidates themselves are the dump's, chosen by :func:`candidate_mask`)."""
 
@@ -52,11 +52,11 @@ def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
     return matchers.get(name)(conf).eval()
 
 
-def build_model(name: str) -> torch.nn.Module:
-    """A fresh network by name, as its matcher builds it (OANet without side channels)."""
+def build_model(name: str, side=()) -> torch.nn.Module:
+    """A fresh network by name, as its matcher builds it, with input channels for the side cues ``side``."""
     if name not in MODELS:
         raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
-    return matchers.get(name)({"weights": "random"}).net
+    return matchers.get(name)({"weights": "random", "side": list(side)}).net
 
 
 def load_model(name: str, weights: str | Path | None = None, candidates: str = "nn") -> torch.nn.Module:
@@ -64,23 +64,24 @@ def load_model(name: str, weights: str | Path | None = None, candidates: str = "
     return pruner(name, weights, candidates).net
 
 
-def predict(model: PrunerMatcher, xs: np.ndarray, ratio: np.ndarray, mutual: np.ndarray) -> dict:
-    """The matcher's decision on one pair (N, 4): inlier ``mask``, ê and the network's ``scores`` (larger = more
-    likely an inlier) for the non-RANSAC decomposition."""
+def predict(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch.Tensor]) -> dict:
+    """The matcher's decision on one pair (N, 4) with its side ``quantities`` (N,): inlier ``mask``, ê and the
+    network's ``scores`` (larger = more likely an inlier) for the non-RANSAC decomposition."""
     pruned = model.prune(torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None],
-                         torch.from_numpy(np.asarray(ratio, np.float32))[None],
-                         torch.from_numpy(np.asarray(mutual) > 0.5)[None])
+                         {k: v[None] for k, v in quantities.items()})
     return {"mask": pruned.inliers[0].cpu().numpy(), "E": pruned.outputs["essential"][0].double().cpu().numpy(),
             "scores": pruned.score[0].double().cpu().numpy()}
 
 
 def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
                    rng: np.random.Generator | None = None, decision: str = "residual",
-                   candidates: str = "nn") -> list[dict]:
+                   candidates: str = "nn", side=()) -> list[dict]:
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC) of one matcher (:func:`pruner`), or of a bare
-    network (one being trained), which then decides as matcher ``name`` with ``decision``."""
+    network (one being trained, fed the side cues ``side``), which then decides as matcher ``name`` with
+    ``decision``."""
     if not isinstance(model, PrunerMatcher):
-        model = matchers.get(name).around(model, {"decision": decision} if name == "lecot" else {})
+        conf = {"decision": decision} if name == "lecot" else {}
+        model = matchers.get(name).around(model, {**conf, "side": list(side)})
     rows = []
     for p in pairs:
         xs_all, ys_all = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
@@ -90,12 +91,12 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
         xs, ys = xs_all[idx], ys_all[idx]
         dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
         if len(xs) >= model.net.min_points:
-            pr = predict(model, xs, p["ratios"].reshape(-1)[idx], p["mutuals"].reshape(-1)[idx])
+            pr = predict(model, xs, pair_quantities(p, idx))
         else:
             pr = {"mask": np.ones(len(xs), bool), "E": None}
         if candidates == "union":
             pr["mask"] = pr["mask"] | candidate_mask(p, "ratio-mutual")[idx]
-        rows.append(_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates == "ratio-mutual"))
+        rows.append(_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates in ("ratio-mutual", "wide")))
     return rows
 
 

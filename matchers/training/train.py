@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from matchers.lecot import LeCoT
 from matchers.protocol import RATIO_THRESHOLD
+from matchers.side import CUES
 
 from . import metrics
 from .data import CorrespondenceDataset, collate, read_pairs
@@ -35,11 +36,12 @@ RELEASED = {"warmup_iters": 100000, "milestones": (200000, 400000), "gamma": 0.4
 CSV_FIELDS = ["iteration", "loss", "cls", "geo", "lr", "skipped", "val_mAP5", "val_mAP20", "val_precision",
               "val_recall", "val_fscore", "elapsed_s", "val_mAP5_ransac"]
 VAL_METRICS = ("mAP20_noransac", "mAP5_ransac")
-VAL_DECISION = {"nn": "residual", "ratio-mutual": LeCoT.default_conf["decision"]}
+VAL_DECISION = {"nn": "residual", "ratio-mutual": LeCoT.default_conf["decision"],
+                "wide": LeCoT.default_conf["decision"]}
 """LeCoT's inlier decision during validation, by candidates: the paper's residual rule on every 1-NN match (the
 OANet protocol, as :mod:`matchers.training.evaluate` scores it), the localization matcher's default decision on
-the NN-ratio candidates it gives the network. OANet and CNe always decide by ``logit > 0``."""
-RESUME_MUST_MATCH = ("model", "candidates", "min_corr")
+the NN-ratio or wide candidates it gives the network. OANet and CNe always decide by ``logit > 0``."""
+RESUME_MUST_MATCH = ("model", "candidates", "min_corr", "side")
 """Arguments that decide which pairs a run trains on: ``--resume`` refuses a checkpoint made with other values."""
 
 
@@ -74,9 +76,26 @@ class Schedule:
 
 
 def forward(net, name: str, batch: dict) -> dict:
+    sides = {"sides": batch["sides"]} if net.side_channels else {}
     if name == "lecot":
-        return net(batch["xs"], batch["ys"])
-    return net(batch["xs"])
+        return net(batch["xs"], batch["ys"], **sides)
+    return net(batch["xs"], **sides)
+
+
+def load_init(net: torch.nn.Module, state: dict, source) -> None:
+    """Load ``state`` into ``net``; an input embedding with fewer side channels than ``net``'s is widened with
+    zero weights, so that the new cues start out ignored and the network starts as the one it was trained as."""
+    own = net.state_dict()
+    widened = dict(state)
+    for key, value in state.items():
+        if key in own and value.dim() == 4 and own[key].dim() == 4 and value.shape[0] == own[key].shape[0] \
+                and value.shape[1] < own[key].shape[1] and value.shape[2:] == own[key].shape[2:]:
+            pad = torch.zeros(value.shape[0], own[key].shape[1] - value.shape[1], *value.shape[2:], dtype=value.dtype)
+            widened[key] = torch.cat([value, pad], dim=1)
+    try:
+        net.load_state_dict(widened)
+    except RuntimeError as e:
+        raise SystemExit(f"--init {source}: its weights do not fit {type(net).__name__} ({str(e)[:200]})") from e
 
 
 def cpu_has_bf16() -> bool:
@@ -102,7 +121,7 @@ def _to(batch: dict, device: torch.device) -> dict:
 
 
 def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bool = False,
-             candidates: str = "nn", decision: str = "residual") -> dict:
+             candidates: str = "nn", decision: str = "residual", side=()) -> dict:
     """mAP without RANSAC (the released criterion), with RANSAC when asked, and P/R/F on the validation pairs."""
     was = net.training
     net.eval()
@@ -111,7 +130,7 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bo
     if cpu:
         net.cpu()
     rows = evaluate_model(net, name, pairs, ransac=ransac, max_corr=max_corr, rng=np.random.default_rng(0),
-                          candidates=candidates, decision=decision)
+                          candidates=candidates, decision=decision, side=side)
     if cpu:
         net.to(dev)
     net.train(was)
@@ -144,8 +163,8 @@ def resolve_min_corr(a, net) -> int:
 
 def load_data(a, min_corr: int) -> TrainData:
     """The ``--train`` files restricted to ``--candidates``, their sampling weights, and ``--val`` thinned."""
-    datasets = [CorrespondenceDataset(f, virtual=a.model != "cne", candidates=a.candidates, min_corr=min_corr)
-                for f in a.train]
+    datasets = [CorrespondenceDataset(f, virtual=a.model != "cne", candidates=a.candidates, min_corr=min_corr,
+                                      side=a.side) for f in a.train]
     for f, ds in zip(a.train, datasets):
         if len(ds) == 0:
             raise SystemExit(f"--train {f}: no pair has {min_corr} or more correspondences with --candidates "
@@ -188,6 +207,7 @@ class State:
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
             "args": args,
+            "side": list(args.get("side") or []),
             "best_fscore": self.best_f,
         }
         if self.scaler is not None:
@@ -207,7 +227,7 @@ def build_state(a, net, device: torch.device, min_corr: int) -> State:
     if a.init:
         if not a.init.exists():
             raise SystemExit(f"--init {a.init}: no such file")
-        net.load_state_dict(load_model(a.model, a.init).state_dict())
+        load_init(net, load_model(a.model, a.init).state_dict(), a.init)
     if a.resume:
         ck = torch.load(a.resume, map_location=device, weights_only=False)
         check_resume_args(a, ck.get("args", {}), min_corr, 2 * getattr(net, "min_points", 1))
@@ -230,16 +250,20 @@ def check_resume_args(a, stored: dict, min_corr: int, default_min_corr: int) -> 
 
     A checkpoint that predates a recorded value holds that argument's default (``nn``; twice the minimum).
     """
-    given = {"model": a.model, "candidates": a.candidates, "min_corr": min_corr}
-    defaults = {"model": a.model, "candidates": "nn", "min_corr": default_min_corr}
+    given = {"model": a.model, "candidates": a.candidates, "min_corr": min_corr, "side": list(a.side)}
+    defaults = {"model": a.model, "candidates": "nn", "min_corr": default_min_corr, "side": []}
     for key in RESUME_MUST_MATCH:
         was = stored.get(key)
         was = defaults[key] if was is None else was
         if was != given[key]:
             flag = "--" + key.replace("_", "-")
-            raise SystemExit(f"--resume {a.resume}: the checkpoint was trained with {flag} {was}, this command "
-                             f"gives {flag} {given[key]}; resume with {flag} {was}, or start a new run "
+            raise SystemExit(f"--resume {a.resume}: the checkpoint was trained with {flag} {_shown(was)}, this "
+                             f"command gives {flag} {_shown(given[key])}; resume with {flag} {_shown(was)}, or start a new run "
                              f"(--init to start from its weights)")
+
+
+def _shown(value) -> str:
+    return " ".join(map(str, value)) or "(none)" if isinstance(value, list) else str(value)
 
 
 def train_step(state: State, a, batch: dict, loss_fn) -> tuple[float | None, dict, str]:
@@ -328,7 +352,7 @@ def validate_and_select(state: State, a, val_pairs: list[dict], log: Log, record
     if not val_pairs:
         return ""
     m = validate(state.net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac",
-                 candidates=a.candidates, decision=VAL_DECISION[a.candidates])
+                 candidates=a.candidates, decision=VAL_DECISION[a.candidates], side=a.side)
     log.row({"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": state.it, "lr": state.sched.lr(state.it - 1),
              "elapsed_s": round(elapsed, 1), "val_mAP5": m["mAP5_noransac"], "val_mAP20": m["mAP20_noransac"],
              "val_precision": m["precision"], "val_recall": m["recall"], "val_fscore": m["fscore"]})
@@ -376,6 +400,9 @@ def parse_args(argv=None):
                         f"ratio {RATIO_THRESHOLD} and the mutual check (what the localization matcher gives a "
                         "pruner); LeCoT validates with the paper's residual rule on the first and with the "
                         "matcher's default decision on the second")
+    p.add_argument("--side", nargs="*", default=[], choices=list(CUES), metavar="CUE",
+                   help=f"side cues fed as extra input channels ({', '.join(CUES)}; matchers.side), recorded in "
+                        "the checkpoint; --init from weights without them widens the input with zero weights")
     p.add_argument("--min-corr", type=int, default=None,
                    help="drop training pairs with fewer correspondences (default: the network's minimum, x2)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -418,7 +445,7 @@ def train(a) -> dict:
     device = torch.device(a.device)
     torch.manual_seed(a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
-    net = build_model(a.model).to(device)
+    net = build_model(a.model, a.side).to(device)
     min_corr = resolve_min_corr(a, net)
     data = load_data(a, min_corr)
     state = build_state(a, net, device, min_corr)
