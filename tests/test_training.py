@@ -333,7 +333,7 @@ def test_dump_candidates_are_the_pipelines_nn_ratio_matches(small_town, tmp_path
     assert kept > 100
 
 
-def test_dump_cli_writes_format_2_from_the_extract_stage(small_town, tmp_path):
+def test_dump_cli_writes_format_3_from_the_extract_stage(small_town, tmp_path):
     """``--dataset custom``: features extracted into the work folder with the config's extract conf, reused by
     ``--features``; the dump's attributes record the format and that conf; a file of another conf is refused."""
     from loc_pipeline.formats.io import FormatError
@@ -345,7 +345,7 @@ def test_dump_cli_writes_format_2_from_the_extract_stage(small_town, tmp_path):
     assert tdump.main([*args, "--workdir", str(tmp_path / "work"), "--out", str(out)]) == 0
     attrs = tdata.read_attrs(out)
     conf = tdump.extract_conf(config.load(overrides=["extract.max_keypoints=512"]))
-    assert attrs["dump_format"] == tdata.DUMP_FORMAT == 2
+    assert attrs["dump_format"] == tdata.DUMP_FORMAT == 3
     assert attrs["extract"] == {**conf, "backend": "opencv"}
     features = Path(attrs["sources"]["images_upright"]["features"])
     assert features.parent == tmp_path / "work" / "images_upright" and features.exists()
@@ -355,6 +355,8 @@ def test_dump_cli_writes_format_2_from_the_extract_stage(small_town, tmp_path):
         n = pair["xs"].reshape(-1, 4).shape[0]
         assert 0 < n <= 512 and pair["ratios1"].shape == pair["sims"].shape == pair["mutuals"].shape == (n,)
         assert np.all((pair["ratios1"] >= 0) & (pair["ratios1"] <= 1)) and np.all(pair["sims"] <= 1.0 + 1e-6)
+        assert pair["logscales"].shape == pair["doris"].shape == (n,) and np.all(np.isfinite(pair["logscales"]))
+        assert np.all((pair["doris"] >= 0) & (pair["doris"] < 360)) and np.std(pair["logscales"]) > 0
     stamp = features.stat().st_mtime_ns
     again = tmp_path / "again.h5"
     assert tdump.main([*args, "--features", str(features), "--workdir", str(tmp_path / "work"),
@@ -365,6 +367,15 @@ def test_dump_cli_writes_format_2_from_the_extract_stage(small_town, tmp_path):
     with pytest.raises(FormatError, match="config"):
         tdump.main([*args, "--set", "extract.max_keypoints=256", "--features", str(features), "--out",
                     str(tmp_path / "other.h5")])
+
+
+def test_geometry_quantities_are_each_candidates_scale_and_orientation_cues():
+    fa = {"scales": np.array([2.0, 4.0]), "oris": np.array([10.0, 350.0])}
+    fb = {"scales": np.array([1.0, 8.0, 4.0]), "oris": np.array([30.0, 5.0, 0.0])}
+    q = tdump.geometry_quantities(fa, fb, np.array([2, 1]))
+    np.testing.assert_allclose(q["logscales"], np.log([4.0 / 2.0, 8.0 / 4.0]), rtol=1e-6)
+    np.testing.assert_allclose(q["doris"], [350.0, 15.0], atol=1e-4)
+    assert tdump.geometry_quantities({"scales": fa["scales"]}, fb, np.array([0, 1])) == {}
 
 
 def test_format_1_dumps_stay_readable_and_are_told_apart(tmp_path):
