@@ -31,6 +31,7 @@ from .nets.geometry import normalize_keypoints, pseudo_intrinsics
 from .nets._checkpoint import read_meta
 from .protocol import RANSAC_THRESHOLD, RATIO_THRESHOLD, WIDE_RATIO_THRESHOLD
 from .side import candidate_quantities, check_side, needs_geometry, num_channels, side_channels
+from .weights_download import official_weights
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -73,12 +74,32 @@ def bundled_weights(name: str, candidates: str = "ratio-mutual") -> Path:
     return WEIGHTS_DIR / BUNDLED[name][candidates]
 
 
+OFFICIAL_WEIGHTS = {
+    "lecot": {"official": "lecot/yfcc"},
+    "cne": {n: n for n in ("ngransac-r0.80", "ngransac-r1.00", "ngransac-rs-r0.80", "ngransac-rs-r1.00")},
+}
+"""The ``weights`` names of each network that load the authors' released files
+(:data:`matchers.weights_download.OFFICIAL`), downloaded into the user cache on first use and verified."""
+
+
 def resolve_weights(name: str, conf: dict) -> Path | None:
-    """The weights file a pruner conf loads (``bundled`` resolved by its candidates); None for ``random``."""
+    """The weights file a pruner conf loads: ``bundled`` resolved by its candidates, an official name
+    (``OFFICIAL_WEIGHTS``) as its verified cached file (downloaded on first use), else the path; None for
+    ``random``."""
     conf = {**PRUNER_CONF, **conf}
-    if conf["weights"] == "random":
+    weights = conf["weights"]
+    if weights == "random":
         return None
-    return bundled_weights(name, candidate_kind(conf)) if conf["weights"] == "bundled" else Path(conf["weights"])
+    if weights == "bundled":
+        return bundled_weights(name, candidate_kind(conf))
+    official = OFFICIAL_WEIGHTS.get(name, {})
+    if isinstance(weights, str) and weights in official:
+        return official_weights(official[weights])
+    others = {n for table in OFFICIAL_WEIGHTS.values() for n in table}
+    if isinstance(weights, str) and weights in others and not Path(weights).exists():
+        raise MissingWeightsError(f"{name}: {weights!r} names official weights of another network; {name} takes "
+                                  f"{', '.join(official) or 'no official name'} (or bundled, random, a file)")
+    return Path(weights)
 
 
 @functools.lru_cache(maxsize=16)
