@@ -141,7 +141,8 @@ def _opener(url: str) -> urllib.request.OpenerDirector:
 
 
 def _local_hint(entry: OfficialFile) -> str:
-    return f"download it yourself and set weights: /path/to/{entry.filename}"
+    local = f"/path/to/{entry.filename}"
+    return f"download it yourself and set weights: {local} (on the command line --set matcher.weights={local})"
 
 
 def _transfer(url: str, tmp: Path, desc: str, timeout: float) -> None:
@@ -149,8 +150,7 @@ def _transfer(url: str, tmp: Path, desc: str, timeout: float) -> None:
     with _opener(url).open(url, timeout=timeout) as response, open(tmp, "wb") as f:
         total = response.headers.get("Content-Length")
         total = int(total) if total is not None else None
-        with tqdm(total=total, unit="B", unit_scale=True, desc=desc, disable=None,
-                  leave=False) as bar:
+        with tqdm(total=total, unit="B", unit_scale=True, desc=desc, disable=None, leave=False) as bar:
             for block in iter(lambda: response.read(CHUNK), b""):
                 f.write(block)
                 bar.update(len(block))
@@ -182,6 +182,7 @@ def download(name: str, entry: OfficialFile, dest: Path, base_url: str | None = 
             raise WeightsDownloadError(f"{name}: the download from {url} does not verify: {problem}; it was "
                                        f"deleted, not cached. Check the mirror ({BASE_URL_ENV}), or "
                                        f"{_local_hint(entry)}")
+        tmp.chmod(0o644)
         tmp.replace(dest)
     finally:
         tmp.unlink(missing_ok=True)

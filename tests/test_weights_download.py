@@ -145,10 +145,15 @@ def test_not_found_names_the_url_and_the_local_file_hint(server, tmp_path):
     assert cache_files(tmp_path) == []
 
 
-def test_offline_names_the_url_and_the_local_file_hint(tmp_path, monkeypatch):
+def closed_port() -> int:
+    """A port on 127.0.0.1 that nothing listens on (bound, then released)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return s.getsockname()[1]
+
+
+def test_offline_names_the_url_and_the_local_file_hint(tmp_path, monkeypatch):
+    port = closed_port()
     monkeypatch.setenv(wd.CACHE_ENV, str(tmp_path / "cache"))
     with pytest.raises(wd.WeightsDownloadError) as err:
         wd.official_weights("ngransac-r0.80", base_url=f"http://127.0.0.1:{port}/")
@@ -157,6 +162,16 @@ def test_offline_names_the_url_and_the_local_file_hint(tmp_path, monkeypatch):
            "weights_e2e_E_r0.80_.net" in message
     assert "set weights: /path/to/weights_e2e_E_r0.80_.net" in message
     assert cache_files(tmp_path) == []
+
+
+def test_the_cli_check_refuses_before_any_stage_when_offline(tmp_path, monkeypatch):
+    """``localize`` checks the matcher's weights before any stage: offline that is the download error."""
+    from loc_pipeline.localize import check_weights
+    monkeypatch.setenv(wd.CACHE_ENV, str(tmp_path / "cache"))
+    port = closed_port()
+    monkeypatch.setenv(wd.BASE_URL_ENV, f"http://127.0.0.1:{port}")
+    with pytest.raises(UserError, match=rf"cannot download http://127\.0\.0\.1:{port}/.*--set matcher\.weights="):
+        check_weights({"name": "lecot", "weights": "official"})
 
 
 def test_the_cache_folder_defaults_under_the_home_cache(monkeypatch, tmp_path):
