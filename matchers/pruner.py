@@ -276,26 +276,45 @@ class PrunerMatcher(BaseModel):
         if n0 == 0 or n1 == 0:
             return result
         cands = nearest_neighbors(d0, d1)
-        keep, nn = self.given(cands), cands.matches0
-        quantities = self.quantities(data, cands)
+        keep = self.given(cands)
         x0, norm = normalized_coordinates(data, "0")
         x1, _ = normalized_coordinates(data, "1")
         result["normalization"] = norm
-        groups: dict[int, list] = {}
-        for k in range(b):
-            idx = torch.nonzero(keep[k]).squeeze(1)
-            j = nn[k, idx]
-            if len(idx) >= self.net.min_points:
-                groups.setdefault(len(idx), []).append((k, idx, j))
-            elif len(idx) and self.conf["small_input"] == "nn":
-                matches0[k, idx] = j
-                scores0[k, idx] = 0.5
-        for group in groups.values():
-            xs = torch.stack([torch.cat([x0[k, idx], x1[k, j]], dim=-1) for k, idx, j in group])[:, None]
-            pruned = self.prune(xs.float(), {key: torch.stack([q[k, idx] for k, idx, _ in group])
-                                             for key, q in quantities.items()})
-            for g, (k, idx, j) in enumerate(group):
-                inlier, confidence = pruned.inliers[g], pruned.confidence[g]
-                matches0[k, idx[inlier]] = j[inlier]
-                scores0[k, idx] = torch.where(inlier, confidence, torch.zeros_like(confidence))
+        counts = keep.sum(1)
+        small = (counts < self.net.min_points)[:, None] & keep
+        if self.conf["small_input"] == "nn":
+            matches0[small] = cands.matches0[small]
+            scores0[small] = 0.5
+        quantities = self.quantities(data, cands)
+        for count, rows in group_rows(counts.tolist(), self.net.min_points).items():
+            self._prune_rows(rows, count, keep, cands.matches0, x0, x1, quantities, result)
         return result
+
+    def _prune_rows(self, rows: list[int], count: int, keep: torch.Tensor, nn: torch.Tensor, x0: torch.Tensor,
+                    x1: torch.Tensor, quantities: dict[str, torch.Tensor], result: dict) -> None:
+        """One :meth:`prune` of the pairs ``rows``, each with ``count`` candidates, written into ``result``.
+
+        The candidates of every pair are gathered at once (their indices in ascending order, as ``nonzero`` lists
+        them), so the network sees the same (G, 1, count, 4) input as stacking the pairs one by one."""
+        at = torch.tensor(rows, device=keep.device)
+        idx = torch.nonzero(keep[at])[:, 1].view(len(rows), count)
+        j = torch.gather(nn[at], 1, idx)
+        xs = torch.cat([gather_points(x0[at], idx), gather_points(x1[at], j)], dim=-1)[:, None]
+        pruned = self.prune(xs.float(), {key: torch.gather(q[at], 1, idx) for key, q in quantities.items()})
+        inlier, confidence = pruned.inliers, pruned.confidence
+        result["matches0"][at[:, None], idx] = torch.where(inlier, j, j.new_tensor(-1))
+        result["matching_scores0"][at[:, None], idx] = torch.where(inlier, confidence, torch.zeros_like(confidence))
+
+
+def group_rows(counts: list[int], min_points: int) -> dict[int, list[int]]:
+    """The pairs (rows) with at least ``min_points`` candidates, grouped by their number of candidates."""
+    groups: dict[int, list[int]] = {}
+    for k, count in enumerate(counts):
+        if count >= min_points:
+            groups.setdefault(count, []).append(k)
+    return groups
+
+
+def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Rows ``idx`` (G, M) of every pair's points ``x`` (G, N, C): (G, M, C)."""
+    return torch.gather(x, 1, idx[..., None].expand(-1, -1, x.shape[-1]))
