@@ -183,3 +183,33 @@ def test_one_pair_at_a_time_reads_in_a_thread_and_each_image_once(tmp_path, monk
     assert len(bench.read_matches(out)) == len(pairs)
     settings = match.thread_settings()
     assert settings["torch_intra_op"] == torch.get_num_threads() == 1 and settings["read"] == settings["write"] == 1
+
+
+def test_end_to_end_bench_names_a_folder_without_hloc(tmp_path, capsys):
+    from loc_pipeline.bench import e2e
+    assert e2e.main(["--peer", "hloc", str(tmp_path), "--e2e", "--out", str(tmp_path / "out")]) == 2
+    assert "hloc/matchers/nearest_neighbor.py not found" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_hloc_s_two_view_geometries_with_inliers_become_calibrated():
+    import pycolmap
+    from loc_pipeline.bench.e2e import CalibratedGeometries
+    shim = CalibratedGeometries()
+    made = shim.TwoViewGeometry(inlier_matches=np.array([[0, 1], [2, 3]], np.uint32))
+    assert made.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED and len(made.inlier_matches) == 2
+    assert shim.TwoViewGeometry().config == pycolmap.TwoViewGeometry().config
+    assert shim.Rigid3d is pycolmap.Rigid3d
+
+
+def test_pruner_cost_times_every_step_and_restores_the_pruner():
+    import matchers.pruner as pruner_mod
+    from loc_pipeline.bench import pruner_cost
+    originals = (pruner_mod.nearest_neighbors, pruner_mod.normalized_coordinates)
+    pair = bench.two_view_pair(200, 0)
+    data = [bench.matcher_inputs([pair], torch.device("cpu"))]
+    row = pruner_cost.measure_one("cne", "nn", data, 1, 1e11)
+    assert row["candidates_mean"] == 200 and row["gflop_per_pair"] > 0
+    assert set(row["steps_ms"]) == set(pruner_cost.STEPS) and row["steps_ms"]["network"] > 0
+    assert sum(row["steps_ms"].values()) == pytest.approx(row["ms_per_pair"])
+    assert (pruner_mod.nearest_neighbors, pruner_mod.normalized_coordinates) == originals

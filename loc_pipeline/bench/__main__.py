@@ -1,10 +1,20 @@
-"""``python -m loc_pipeline.bench [--scale | --peer hloc DIR] ...``: the kernel and match-stage benchmark, with
-``--scale`` the map-size benchmark, with ``--peer`` the nearest-neighbour kernel against an hloc checkout."""
+"""``python -m loc_pipeline.bench [--scale | --pruner-cost | --peer hloc DIR [--e2e]] ...``: the kernel and
+match-stage benchmark, with ``--scale`` the map-size benchmark, with ``--pruner-cost`` the pruners' steps on real
+features, with ``--peer`` the nearest-neighbour kernel against an hloc checkout,
+with ``--peer`` and ``--e2e`` the whole pipeline against hloc's on a Strecha split."""
 import sys
+
+if "--peer" in sys.argv[1:] and "--e2e" in sys.argv[1:]:
+    from .e2e import main
+    sys.exit(main(sys.argv[1:]))
 
 if "--peer" in sys.argv[1:]:
     from .peer import main
     sys.exit(main(sys.argv[1:]))
+
+if "--pruner-cost" in sys.argv[1:]:
+    from .pruner_cost import main
+    sys.exit(main([a for a in sys.argv[1:] if a != "--pruner-cost"]))
 
 if "--scale" in sys.argv[1:]:
     from .scale import main

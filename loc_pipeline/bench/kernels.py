@@ -394,10 +394,10 @@ def markdown(result: dict) -> str:
               f"{RANSAC_THRESHOLD * FOCAL:.1f} px); OpenCV `findEssentialMat` (prob 0.999, its default "
               "1000 iterations), pycolmap `estimate_essential_matrix` (default RANSACOptions).", "",
               "| method | N | ms | inliers | true inliers found |", "|---|---|---|---|---|"]
-    for r in result["ransac"]:
+    for r in result.get("ransac", []):
         lines.append(f"| {r['method']} | {r['n']} | {_fmt(r['ms'])} | {r['inliers']} | "
                      f"{r['true_found']} / {r['true_inliers']} |")
-    s = result["match_stage"]
+    s = result.get("match_stage", {"features": "not run (--matchers-only)", "rows": []})
     lines += ["", f"### Match stage end to end (`match.main`, h5 read to h5 write): {s['features']}, "
               f"all {s['rows'][0]['pairs'] if s['rows'] else 0} pairs", "",
               "| matcher | pairs/s, 1 pair at a time | pairs/s, batched (batch_size) | speed-up | same matches0 "
@@ -442,7 +442,7 @@ def targets(result: dict) -> list[dict]:
     if ("lecot", 8192) in rows:
         peak = rows["lecot", 8192]["single"]["peak_mib"]
         out.append({"target": "LeCoT N=8192 peak under 2 GiB", "measured": f"{peak:.0f} MiB", "met": peak < 2048})
-    for r in result["match_stage"]["rows"]:
+    for r in result.get("match_stage", {"rows": []})["rows"]:
         out.append({"target": f"match stage ({r['matcher']}) batched >= 2x one pair at a time",
                     "measured": f"x{r['speedup']:.2f}", "met": r["speedup"] >= 2})
         out.append({"target": f"match stage ({r['matcher']}) batched == unbatched matches0",
@@ -464,7 +464,21 @@ def parse_args(argv):
     parser.add_argument("--budget", type=float, default=2.0, help="seconds after which repeats stop")
     parser.add_argument("--match-keypoints", type=int, help="keypoints per image of the match-stage features")
     parser.add_argument("--batch-size", type=int, default=8, help="batch_size of the batched match stage")
+    parser.add_argument("--matchers-only", action="store_true",
+                        help="only the matchers' table (no RANSAC, match stage, profile or thread scaling)")
     return parser.parse_args(argv)
+
+
+def bench_rest(result: dict, args, sizes, repeats, budget, keypoints, device, log) -> None:
+    """RANSAC, the match stage, LeCoT's profile and thread scaling, added to ``result``."""
+    result["ransac"] = bench_ransac(sizes, repeats, budget, log)
+    with tempfile.TemporaryDirectory(dir=args.out) as work:
+        result["match_stage"] = bench_match_stage(args.matchers, Path(work), args.quick, keypoints, args.batch_size,
+                                                  1 if args.quick else 3, device, log)
+    if "lecot" in args.matchers:
+        result["lecot_profile_n"] = 2000 if 2000 in sizes else sizes[len(sizes) // 2]
+        result["lecot_profile"] = lecot_profile(result["lecot_profile_n"], device)
+        result["thread_scaling"] = thread_scaling(result["lecot_profile_n"], device, args.quick, log)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -502,14 +516,8 @@ def main(argv: list[str] | None = None) -> int:
     log(f"GEMM: {result['gemm']['best_flops'] / 1e9:.1f} GFLOP/s (threads {torch.get_num_threads()})")
     result["matchers"] = bench_matchers(args.matchers, sizes, device, result["gemm"]["best_flops"], repeats, budget,
                                         quick, log)
-    result["ransac"] = bench_ransac(sizes, repeats, budget, log)
-    with tempfile.TemporaryDirectory(dir=args.out) as work:
-        result["match_stage"] = bench_match_stage(args.matchers, Path(work), quick, keypoints, args.batch_size,
-                                                  1 if quick else 3, device, log)
-    if "lecot" in args.matchers:
-        result["lecot_profile_n"] = 2000 if 2000 in sizes else sizes[len(sizes) // 2]
-        result["lecot_profile"] = lecot_profile(result["lecot_profile_n"], device)
-        result["thread_scaling"] = thread_scaling(result["lecot_profile_n"], device, quick, log)
+    if not args.matchers_only:
+        bench_rest(result, args, sizes, repeats, budget, keypoints, device, log)
     result["targets"] = targets(result)
     result["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     result["seconds"] = time.perf_counter() - started

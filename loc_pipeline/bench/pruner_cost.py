@@ -1,0 +1,174 @@
+"""``python -m loc_pipeline.bench --pruner-cost``: where a pruner's time per pair goes, on real features.
+
+Every pruner (``--matchers``, bundled weights) runs with each kind of candidates (``ratio-mutual``: the default
+conf; ``wide``: ratio 0.95, no mutual check; ``nn``: every 1-NN match, ``small_input: none``) on real pairs of
+neighbouring Strecha photos at each ``--keypoints``, one pair per forward. Each step of
+``matchers.pruner.PrunerMatcher._forward`` is timed by wrapping it for the run: the nearest-neighbour kernel, the
+candidate rule (``given``), the coordinates' normalization, the side quantities, the network, the decision, and
+what is left (gathering the candidates, writing the matches, the rest of ``prune``). The network's FLOPs over
+the same call (``kernels.Instrumented``) divided by the fp32 GEMM rate measured at the start are its floor; the
+network's floor leaves out the FLOPs of the nearest-neighbour kernel.
+Writes ``pruner_cost.json`` and ``pruner_cost.md`` to ``--out`` (and the features under it).
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import itertools
+import json
+import os
+import shlex
+import statistics
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import torch
+
+import matchers
+import matchers.pruner as pruner_mod
+from matchers.pruner import PAPER_PROTOCOL, WIDE_PROTOCOL
+
+from .kernels import Instrumented, gemm_rate
+from .machine import machine
+from .peer import DEFAULT_IMAGES
+
+KINDS = {"ratio-mutual": {}, "wide": dict(WIDE_PROTOCOL), "nn": dict(PAPER_PROTOCOL)}
+STEPS = ("nearest_neighbors", "given", "normalize", "quantities", "network", "decide", "other")
+
+
+@contextlib.contextmanager
+def step_timers(model, totals: dict):
+    """Adds each step's seconds to ``totals`` while active; every wrapped function is restored after."""
+    wrapped = [(pruner_mod, "nearest_neighbors", "nearest_neighbors"),
+               (pruner_mod, "normalized_coordinates", "normalize"), (model, "given", "given"),
+               (model, "quantities", "quantities"), (model.net, "forward", "network"), (model, "decide", "decide")]
+    saved = []
+    for owner, attr, step in wrapped:
+        original = getattr(owner, attr)
+        saved.append((owner, attr, original, attr in vars(owner)))
+
+        def timed(*args, _f=original, _step=step, **kwargs):
+            start = time.perf_counter()
+            try:
+                return _f(*args, **kwargs)
+            finally:
+                totals[_step] += time.perf_counter() - start
+        setattr(owner, attr, timed)
+    try:
+        yield
+    finally:
+        for owner, attr, original, own in reversed(saved):
+            if own:
+                setattr(owner, attr, original)
+            else:
+                delattr(owner, attr)
+
+
+def pair_data(features: Path, images: Path, num_pairs: int) -> list[dict]:
+    """Matcher inputs of the first ``num_pairs`` pairs of photos at most two apart, with their intrinsics."""
+    from ..datasets.strecha import load_scene
+    from ..match import FeatureCache, pair_inputs
+    calibration = {name.split("/")[-1]: cam.calibration_matrix() for name, cam, _ in load_scene(images.parent)}
+    cache = FeatureCache(features)
+    names = sorted(cache.file.keys())
+    pairs = [(a, b) for (i, a), (j, b) in itertools.combinations(enumerate(names), 2) if j - i <= 2][:num_pairs]
+    data = [pair_inputs(cache(a), cache(b), calibration[a], calibration[b]) for a, b in pairs]
+    cache.close()
+    return data
+
+
+def measure_one(name: str, kind: str, data: list[dict], repeats: int, floor_rate: float) -> dict:
+    """Time per pair and per step of one pruner with one kind of candidates over the pairs ``data``."""
+    model = matchers.get(name)(dict(KINDS[kind])).eval()
+    counts = [int(model.given(pruner_mod.nearest_neighbors(d["descriptors0"], d["descriptors1"])).sum())
+              for d in data]
+    instrumented = Instrumented(torch.device("cpu"))
+    flops = statistics.mean(instrumented(lambda: model(d))[0] for d in data)
+    net_flops = flops - statistics.mean(
+        instrumented(lambda: pruner_mod.nearest_neighbors(d["descriptors0"], d["descriptors1"]))[0] for d in data)
+    totals: dict = collections.defaultdict(float)
+    total = 0.0
+    with step_timers(model, totals):
+        for _ in range(repeats):
+            for d in data:
+                start = time.perf_counter()
+                model(d)
+                total += time.perf_counter() - start
+    calls = repeats * len(data)
+    totals["other"] = total - sum(totals.values())
+    ms = 1e3 * total / calls
+    floor_ms = 1e3 * flops / floor_rate
+    return {"matcher": name, "kind": kind, "candidates_mean": statistics.mean(counts),
+            "candidates_range": [min(counts), max(counts)], "ms_per_pair": ms,
+            "steps_ms": {s: 1e3 * totals[s] / calls for s in STEPS}, "gflop_per_pair": flops / 1e9,
+            "floor_ms": floor_ms, "x_floor": ms / floor_ms if floor_ms else None,
+            "network_floor_ms": 1e3 * net_flops / floor_rate,
+            "network_x_floor": totals["network"] / calls / (net_flops / floor_rate) if net_flops else None}
+
+
+def markdown(result: dict) -> str:
+    """The run as a markdown section for docs/benchmarks.md."""
+    m = result["machine"]
+    lines = [f"## Pruner cost per pair on real features, {result['date']}", "", f"`{result['command']}`", "",
+             f"- machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} with {m['threads']} "
+             f"threads; load average at start {', '.join(f'{x:.2f}' for x in m['load_average'] or [])}, end "
+             f"{', '.join(f'{x:.2f}' for x in result['load_average_end'])}; GEMM floor rate "
+             f"{result['gemm']['best_flops'] / 1e9:.1f} GFLOP/s",
+             f"- {result['pairs']} pairs of {result['images']}, x {result['repeats']} repeats, one pair per forward", "",
+             "| keypoints | matcher | candidates | mean (range) | ms/pair | x floor (all / network) | "
+             + " | ".join(f"{s} ms" for s in STEPS) + " |", "|---|---|---|---|---|---|" + "---|" * len(STEPS)]
+    for r in result["rows"]:
+        lo, hi = r["candidates_range"]
+        lines.append(f"| {r['keypoints']} | {r['matcher']} | {r['kind']} | {r['candidates_mean']:.0f} ({lo}-{hi}) "
+                     f"| {r['ms_per_pair']:.1f} | {r['x_floor']:.2f} / {r['network_x_floor']:.2f} | "
+                     + " | ".join(f"{r['steps_ms'][s]:.1f}" for s in STEPS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(prog="python -m loc_pipeline.bench --pruner-cost",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--images", type=Path, default=DEFAULT_IMAGES,
+                        help="a Strecha scene's images/ (default ../shared/data/strecha/fountain-P11/images)")
+    parser.add_argument("--keypoints", type=int, nargs="+", default=[1024, 4096])
+    parser.add_argument("--matchers", nargs="+", default=["lecot", "oanet", "cne"], choices=list(pruner_mod.BUNDLED))
+    parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
+    parser.add_argument("--pairs", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    parser.add_argument("--out", type=Path, default=Path("outputs") / "bench" / "pruner_cost")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Measure; write ``pruner_cost.json`` and ``pruner_cost.md`` to ``--out``."""
+    from .. import extract
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    result = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+              "command": "python -m loc_pipeline.bench --pruner-cost" + "".join(f" {shlex.quote(a)}" for a in argv),
+              "machine": machine(torch.device("cpu")), "images": str(args.images), "pairs": args.pairs,
+              "repeats": args.repeats, "rows": []}
+    result["gemm"] = gemm_rate(torch.device("cpu"), [(2048, 2048, 2048), (4096, 128, 384)], 5)
+    names = sorted(p.name for p in args.images.iterdir() if p.suffix.lower() in (".jpg", ".png"))
+    for keypoints in args.keypoints:
+        features = extract.main({"max_keypoints": keypoints}, args.images, args.out / f"features-{keypoints}.h5",
+                                names)
+        data = pair_data(features, args.images, args.pairs)
+        for name, kind in itertools.product(args.matchers, args.kinds):
+            row = {"keypoints": keypoints, **measure_one(name, kind, data, args.repeats, result["gemm"]["best_flops"])}
+            result["rows"].append(row)
+            print(f"{keypoints} {name} {kind}: {row['candidates_mean']:.0f} candidates, {row['ms_per_pair']:.1f} ms "
+                  f"per pair, network {row['steps_ms']['network']:.1f} ms", flush=True)
+    result["load_average_end"] = list(os.getloadavg())
+    (args.out / "pruner_cost.json").write_text(json.dumps(result, indent=1, default=str))
+    text = markdown(result)
+    (args.out / "pruner_cost.md").write_text(text)
+    print(text)
+    return 0
