@@ -16,6 +16,7 @@ from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import h5py
 import numpy as np
 import torch
 from .runtime.progress import tqdm
@@ -26,7 +27,7 @@ from matchers.base import UserError
 from .runtime import executor as executor_mod, faults
 from .formats.h5store import H5Writer
 from .runtime.progress import RateEstimate
-from .formats.io import (FormatError, config_hash, list_h5_names, names_to_pair, names_to_pair_old, open_h5, read_pairs,
+from .formats.io import (FormatError, config_hash, names_to_pair, names_to_pair_old, open_h5, read_pairs,
                          unique_pairs)
 
 logger = logging.getLogger("loc_pipeline")
@@ -136,8 +137,20 @@ def matcher_tag(conf: dict) -> str:
     return f"{conf['name']}-{config_hash(matcher_identity(conf))[:8]}"
 
 
-def check_names(pairs: list[tuple[str, str]], feature_names: set[str], pairs_path: Path, features: Path) -> None:
-    missing = sorted({n for p in pairs for n in p if n not in feature_names})
+def has_features(f, name: str) -> bool:
+    """Whether the open features file ``f`` holds image ``name``: a group with datasets (hloc's rule, as
+    ``list_h5_names``), looked up by name instead of visiting every dataset of the file."""
+    try:
+        group = f.get(name)
+    except (KeyError, ValueError, TypeError):
+        return False
+    return isinstance(group, h5py.Group) and any(isinstance(group.get(k), h5py.Dataset) for k in group.keys())
+
+
+def check_names(pairs: list[tuple[str, str]], features: Path, pairs_path: Path) -> None:
+    """Refuse pairs naming images without features in ``features``, naming the first few."""
+    with open_h5(features) as f:
+        missing = sorted(n for n in {n for p in pairs for n in p} if not has_features(f, n))
     if missing:
         shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
         raise PairsError(f"{pairs_path}: {len(missing)} image(s) have no features in {features}: {shown}")
@@ -158,7 +171,7 @@ def main(conf: dict, pairs_path: Path, features: Path, matches_path: Path, overw
     pairs = unique_pairs(read_pairs(pairs_path))
     if not pairs:
         raise PairsError(f"{pairs_path}: no pairs to match (empty file?)")
-    check_names(pairs, set(list_h5_names(features)), Path(pairs_path), Path(features))
+    check_names(pairs, Path(features), Path(pairs_path))
     writer = H5Writer(matches_path, {"matcher": matcher_identity({"name": name, **model.conf})}, "matches",
                       overwrite=overwrite)
     todo = [p for p in pairs if not stored_pair_keys(writer.done, *p)]

@@ -213,3 +213,18 @@ def test_pruner_cost_times_every_step_and_restores_the_pruner():
     assert set(row["steps_ms"]) == set(pruner_cost.STEPS) and row["steps_ms"]["network"] > 0
     assert sum(row["steps_ms"].values()) == pytest.approx(row["ms_per_pair"])
     assert (pruner_mod.nearest_neighbors, pruner_mod.normalized_coordinates) == originals
+
+
+def test_pairs_are_checked_against_the_features_by_name(tmp_path):
+    from loc_pipeline.formats.io import list_h5_names
+    path = tmp_path / "features.h5"
+    with h5py.File(path, "w") as f:
+        for name in ("db/a.jpg", "b.jpg"):
+            f.create_dataset(f"{name}/keypoints", data=np.zeros((3, 2), np.float32))
+        f.create_group("empty.jpg")
+    candidates = ["db/a.jpg", "b.jpg", "db", "empty.jpg", "flat.jpg", "c.jpg", "db/a.jpg/keypoints", "x/y.jpg"]
+    with h5py.File(path, "r") as f:
+        assert sorted(n for n in candidates if match.has_features(f, n)) == list_h5_names(path) == ["b.jpg", "db/a.jpg"]
+    match.check_names([("db/a.jpg", "b.jpg")], path, tmp_path / "pairs.txt")
+    with pytest.raises(match.PairsError, match=r"pairs.txt: 2 image\(s\) have no features in .*: c.jpg, db$"):
+        match.check_names([("db/a.jpg", "c.jpg"), ("db", "b.jpg")], path, tmp_path / "pairs.txt")

@@ -29,7 +29,7 @@ from pathlib import Path
 import pycolmap
 import torch
 
-from .. import config as config_mod, evaluate
+from .. import config as config_mod, evaluate, match
 from ..datasets.base import kfold_localization_splits
 from ..datasets.strecha import load_scene
 from ..formats.io import write_query_list
@@ -152,7 +152,8 @@ def markdown(result: dict) -> str:
     lines = [f"## End to end vs hloc, {result['date']}", "", f"`{result['command']}`", "",
              f"- machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} with {m['threads']} "
              f"threads; load average at start {', '.join(f'{x:.2f}' for x in m['load_average'] or [])}, end "
-             f"{', '.join(f'{x:.2f}' for x in result['load_average_end'])}",
+             f"{', '.join(f'{x:.2f}' for x in result['load_average_end'])}; OMP_WAIT_POLICY "
+             f"{result['threads']['omp_wait_policy'] or 'unset'}",
              f"- hloc checkout: `{result['hloc']}` ({result['hloc_commit'] or 'commit unknown'})",
              f"- split: {result['split']}", "",
              "| round | side | total s | " + " | ".join(STAGES) + " | accuracy |",
@@ -203,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     split = split_of(args.scene, args.folds, args.fold, args.out / "derived")
     result = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
               "command": "python -m loc_pipeline.bench" + "".join(f" {shlex.quote(a)}" for a in argv),
-              "machine": machine(torch.device("cpu")), "hloc": str(checkout), "hloc_commit": git_commit(checkout),
+              "machine": machine(torch.device("cpu")), "threads": match.thread_settings(), "hloc": str(checkout),
+              "hloc_commit": git_commit(checkout),
               "split": f"{split.name} of {args.scene}: {len(split.db_names)} database images, {len(split.queries)} "
                        f"queries, exhaustive pairs, {args.keypoints} SIFT keypoints, NN-ratio 0.8 + mutual",
               "thresholds": [list(t) for t in split.thresholds]}

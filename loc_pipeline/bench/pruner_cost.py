@@ -116,7 +116,8 @@ def markdown(result: dict) -> str:
              f"- machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} with {m['threads']} "
              f"threads; load average at start {', '.join(f'{x:.2f}' for x in m['load_average'] or [])}, end "
              f"{', '.join(f'{x:.2f}' for x in result['load_average_end'])}; GEMM floor rate "
-             f"{result['gemm']['best_flops'] / 1e9:.1f} GFLOP/s",
+             f"{result['gemm']['best_flops'] / 1e9:.1f} GFLOP/s; OMP_WAIT_POLICY "
+             f"{os.environ.get('OMP_WAIT_POLICY') or 'unset'}",
              f"- {result['pairs']} pairs of {result['images']}, x {result['repeats']} repeats, one pair per forward", "",
              "| keypoints | matcher | candidates | mean (range) | ms/pair | x floor (all / network) | "
              + " | ".join(f"{s} ms" for s in STEPS) + " |", "|---|---|---|---|---|---|" + "---|" * len(STEPS)]
