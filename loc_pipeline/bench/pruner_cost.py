@@ -158,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
               "repeats": args.repeats, "rows": []}
     result["gemm"] = gemm_rate(torch.device("cpu"), [(2048, 2048, 2048), (4096, 128, 384)], 5)
     names = sorted(p.name for p in args.images.iterdir() if p.suffix.lower() in (".jpg", ".png"))
+    text = write(result, args.out)
     for keypoints in args.keypoints:
         features = extract.main({"max_keypoints": keypoints}, args.images, args.out / f"features-{keypoints}.h5",
                                 names)
@@ -167,9 +168,15 @@ def main(argv: list[str] | None = None) -> int:
             result["rows"].append(row)
             print(f"{keypoints} {name} {kind}: {row['candidates_mean']:.0f} candidates, {row['ms_per_pair']:.1f} ms "
                   f"per pair, network {row['steps_ms']['network']:.1f} ms", flush=True)
-    result["load_average_end"] = list(os.getloadavg())
-    (args.out / "pruner_cost.json").write_text(json.dumps(result, indent=1, default=str))
-    text = markdown(result)
-    (args.out / "pruner_cost.md").write_text(text)
+            text = write(result, args.out)
     print(text)
     return 0
+
+
+def write(result: dict, out: Path) -> str:
+    """``pruner_cost.json`` and ``pruner_cost.md`` of the rows so far (a long run keeps what it measured)."""
+    result["load_average_end"] = list(os.getloadavg())
+    (out / "pruner_cost.json").write_text(json.dumps(result, indent=1, default=str))
+    text = markdown(result)
+    (out / "pruner_cost.md").write_text(text)
+    return text
