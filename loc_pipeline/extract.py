@@ -8,7 +8,10 @@ float16 rounds them to 1 px above 1024).
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -20,6 +23,7 @@ from .formats.images import ImageError, list_images, read_gray
 from .runtime import executor as executor_mod, faults
 from .formats.h5store import H5Writer
 from .runtime.progress import RateEstimate
+from .runtime.threads import cpu_threads
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -141,21 +145,51 @@ def extract_into(writer: H5Writer, todo: Sequence[str], image_dir: Path, conf: d
     skipped: list[str] = []
     empty = 0
     estimate = RateEstimate(label, len(todo), "img") if progress else None
+    results = in_parallel(todo, image_dir, conf, detect)
     for name in tqdm(todo, desc=label, unit="img", disable=not todo or not progress):
         if estimate:
             estimate.tick()
-        try:
-            feats = extract_image(image_dir / name, conf, detect)
-        except ImageError as err:
+        feats = next(results)
+        if isinstance(feats, ImageError):
             if not skip_unreadable:
-                raise
-            logger.warning("skipping unreadable image: %s", err)
+                raise feats
+            logger.warning("skipping unreadable image: %s", feats)
             skipped.append(name)
             continue
         empty += len(feats["keypoints"]) == 0
         writer.add(name, feats, {"keypoints": {"uncertainty": 1.0}})
         faults.checkpoint("extract", writer.added)
     return skipped, empty
+
+
+def in_parallel(todo: Sequence[str], image_dir: Path, conf: dict, detect: Callable[[np.ndarray], dict] | None):
+    """The features of each image of ``todo``, in order, extracted by up to ``cpu_threads()`` threads (OpenCV
+    SIFT releases the GIL) with a bounded lookahead; one at a time for another backend's ``detect``. An image's
+    error is raised when its turn comes, so what came before it is written first."""
+    workers = cpu_threads() if detect is None else 1
+    if workers <= 1 or len(todo) <= 1:
+        for name in todo:
+            yield _run(extract_image, image_dir / name, conf, detect)
+        return
+    with ThreadPoolExecutor(workers, thread_name_prefix="extract") as pool:
+        window: deque = deque()
+        names = iter(todo)
+        for name in itertools.islice(names, 2 * workers):
+            window.append(pool.submit(extract_image, image_dir / name, conf, detect))
+        while window:
+            future = window.popleft()
+            nxt = next(names, None)
+            if nxt is not None:
+                window.append(pool.submit(extract_image, image_dir / nxt, conf, detect))
+            yield _run(future.result)
+
+
+def _run(fn, *args):
+    """``fn(*args)``, or the ImageError it raised, returned to be raised by the consumer in order."""
+    try:
+        return fn(*args)
+    except ImageError as err:
+        return err
 
 
 def extract_chunk(writer: H5Writer, names: list[str], image_dir: Path, conf: dict, skip_unreadable: bool,

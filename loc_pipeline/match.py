@@ -20,6 +20,7 @@ import h5py
 import numpy as np
 import torch
 from .runtime.progress import tqdm
+from .runtime.threads import cpu_threads
 
 import matchers
 from matchers.base import UserError
@@ -201,11 +202,12 @@ READ_THREADS = WRITE_THREADS = 1
 
 
 def thread_settings() -> dict:
-    """The threads the match stage runs on, as a manifest records them: torch's intra-op and inter-op threads (set
-    with ``torch.set_num_threads``, or OMP_NUM_THREADS), the reader and writer thread, and OpenMP's wait policy
+    """The threads the stages run on, as a manifest records them: torch's intra-op and inter-op threads (set
+    with ``torch.set_num_threads``, or OMP_NUM_THREADS), the match stage's reader and writer thread, the extract
+    stage's image threads (``runtime.threads.cpu_threads``), and OpenMP's wait policy
     (``PASSIVE`` keeps idle OpenMP threads from spinning on a machine shared with other work)."""
     return {"torch_intra_op": torch.get_num_threads(), "torch_inter_op": torch.get_num_interop_threads(),
-            "read": READ_THREADS, "write": WRITE_THREADS,
+            "read": READ_THREADS, "write": WRITE_THREADS, "extract": cpu_threads(),
             **{k.lower(): os.environ.get(k) for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}}
 
 

@@ -48,3 +48,28 @@ def test_image_without_keypoints_gives_empty_arrays(tmp_path):
     (tmp_path / "flat.png").write_bytes(cv2.imencode(".png", np.full((100, 100), 128, np.uint8))[1].tobytes())
     f = extract.extract_image(tmp_path / "flat.png", extract.DEFAULT_CONF)
     assert f["keypoints"].shape == (0, 2) and f["descriptors"].shape == (128, 0)
+
+
+def test_images_extracted_in_parallel_give_the_file_one_thread_gives(tmp_path, monkeypatch):
+    """Several threads, the same features in the same order; an unreadable image in the middle is skipped in its
+    turn, or stops the stage in its turn."""
+    rng = np.random.default_rng(1)
+    for k in range(5):
+        img = cv2.GaussianBlur((rng.random((200, 260)) * 255).astype(np.uint8), (5, 5), 1.2)
+        cv2.imwrite(str(tmp_path / f"{k}.png"), img)
+    (tmp_path / "2.png").write_bytes(b"not an image")
+    names = [f"{k}.png" for k in range(5)]
+    runs = {}
+    for threads in (1, 3):
+        monkeypatch.setattr(extract, "cpu_threads", lambda: threads)
+        out = extract.main({"max_keypoints": 200}, tmp_path, tmp_path / f"t{threads}.h5", names, skip_unreadable=True)
+        runs[threads] = {n: read_features(out, n) for n in names if n != "2.png"}
+        assert (tmp_path / f"t{threads}_skipped.txt").read_text().split() == ["2.png"]
+    for name, feats in runs[1].items():
+        for key, value in feats.items():
+            np.testing.assert_array_equal(value, runs[3][name][key], err_msg=f"{name}: {key}")
+    monkeypatch.setattr(extract, "cpu_threads", lambda: 3)
+    import pytest
+    from loc_pipeline.formats.images import ImageError
+    with pytest.raises(ImageError, match="2.png"):
+        extract.main({"max_keypoints": 200}, tmp_path, tmp_path / "stops.h5", names)
