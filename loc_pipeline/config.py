@@ -48,16 +48,20 @@ MATCHER_CONFS: dict[str, dict[str, Any]] = {
     "lecot-paper": {"name": "lecot", **_PAPER_CANDIDATES, "decision": "residual"},
     "oanet-paper": {"name": "oanet", **_PAPER_CANDIDATES},
     "cne-paper": {"name": "cne", **_PAPER_CANDIDATES},
+    # AdaLAM's handcrafted filter of every 1-NN match by local affine models, on the features' scales and
+    # orientations, kornia's defaults (matchers.adalam): the no-weights alternative to a learned pruner
+    "AdaLAM": {"name": "adalam"},
 }
 """Named matcher sections: ``--matcher NAME`` (or ``matcher_conf(NAME)``) starts the matcher section from one;
 the matcher's ``default_conf`` fills in the keys a preset leaves out, and ``--set matcher.KEY=VALUE`` overrides any."""
 
-MATCHER_ALIASES = {"nearest_neighbor": "NN-ratio"}
+MATCHER_ALIASES = {"nearest_neighbor": "NN-ratio", "adalam": "AdaLAM"}
 """Registry names that select a preset of another name: ``--matcher nearest_neighbor`` is the default NN-ratio."""
 
 MATCHER_HELP = ("matcher preset, which replaces the config's matcher section: " + ", ".join(MATCHER_CONFS)
                 + "; 'nearest_neighbor' is NN-ratio (ratio 0.8 and mutual check, the default config's matcher), "
-                  "'NN-mutual' the mutual check alone (loc_pipeline.config.MATCHER_CONFS)")
+                  "'NN-mutual' the mutual check alone, 'AdaLAM' (or 'adalam') kornia's AdaLAM filter "
+                  "(loc_pipeline.config.MATCHER_CONFS)")
 
 DEFAULTS: dict[str, Any] = {
     "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},
