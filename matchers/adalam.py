@@ -27,14 +27,31 @@ GEOMETRY_INPUTS = {"scale_rate_threshold": ("scales0", "scales1"),
 """The inputs each of AdaLAM's checks reads; a check set to null needs none."""
 
 
+KORNIA_KEYS = ("area_ratio", "search_expansion", "ransac_iters", "min_inliers", "min_confidence",
+               "orientation_difference_threshold", "scale_rate_threshold", "detected_scale_rate_threshold", "refit",
+               "force_seed_mnn")
+"""The matcher's keys that are kornia's AdaLAM config keys (all but ``no_seed_fallback``)."""
+
+FALLBACK_RATIO_SQ = 0.95
+"""Kornia keeps the matches with a squared ratio up to this when no seed survives."""
+
+
 def kornia_config(conf: dict, device: torch.device) -> dict:
-    """Kornia's AdaLAM config: its defaults, the keys of ``conf`` and ``device``."""
-    return {**get_adalam_default_config(), **{k: conf[k] for k in AdaLAM.default_conf}, "device": device}
+    """Kornia's AdaLAM config: its defaults, the kornia keys of ``conf`` and ``device``."""
+    return {**get_adalam_default_config(), **{k: conf[k] for k in KORNIA_KEYS}, "device": device}
+
+
+def _is_fallback(idx: torch.Tensor, inverse: torch.Tensor, ratio_sq: torch.Tensor) -> bool:
+    """Whether kornia returned its no-seed answer: every match with ``ratio_sq`` <= 0.95, in index order, scored by
+    its own ``ratio_sq`` (a local RANSAC's inverse confidence never equals all of them)."""
+    fallback = torch.nonzero(ratio_sq <= FALLBACK_RATIO_SQ).squeeze(1)
+    return (len(idx) == len(fallback) and torch.equal(idx[:, 0], fallback)
+            and torch.equal(inverse.reshape(-1), ratio_sq[fallback]))
 
 
 def filter_matches(config: dict, kpts0: torch.Tensor, kpts1: torch.Tensor, nn: torch.Tensor, ratio_sq: torch.Tensor,
                    mutual: torch.Tensor | None, size0, size1, oris0=None, oris1=None, scales0=None,
-                   scales1=None) -> tuple[torch.Tensor, torch.Tensor]:
+                   scales1=None, no_seed_fallback: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """The matches (M, 2) AdaLAM keeps among the 1-NN matches ``nn`` (N0,) of ``kpts0`` (N0, 2) in ``kpts1``
     (N1, 2), in pixels, and their confidence in (0, 1] (M,), larger = better.
 
@@ -42,13 +59,17 @@ def filter_matches(config: dict, kpts0: torch.Tensor, kpts1: torch.Tensor, nn: t
     mutual-NN flags, which restrict the seeds (None: any match may seed). ``size0``/``size1`` are image sizes, read
     only through their area. Orientations are in degrees and scales in any unit common to both images: only the
     change of each between the images is read, so OpenCV's angle (the negated kornia one) and keypoint size work
-    as they are. The confidence is 1 - kornia's inverse RANSAC confidence; if no seed survives, kornia keeps the
-    matches with ``ratio_sq`` <= 0.95 and this is 1 - ``ratio_sq``.
+    as they are. The confidence is 1 - kornia's inverse RANSAC confidence. If no seed survives (no neighbourhood
+    with ``min_inliers`` matches), kornia keeps the matches with ``ratio_sq`` <= 0.95 (confidence 1 - ``ratio_sq``);
+    without ``no_seed_fallback`` there are then no matches.
     """
+    ratio_sq = ratio_sq.float()
     idx, inverse = AdalamFilter(config).filter_matches(
-        kpts0.float(), kpts1.float(), nn, ratio_sq.float(), mutual if config["force_seed_mnn"] else None,
+        kpts0.float(), kpts1.float(), nn, ratio_sq, mutual if config["force_seed_mnn"] else None,
         tuple(float(s) for s in size0), tuple(float(s) for s in size1), oris0, oris1, scales0, scales1,
         return_dist=True)
+    if not no_seed_fallback and _is_fallback(idx, inverse, ratio_sq):
+        return idx[:0], inverse.new_zeros(0)
     return idx, 1 - inverse.reshape(-1)
 
 
@@ -64,16 +85,22 @@ class AdaLAM(BaseModel):
     ``scale_rate_threshold`` 1.5 (null or >= 10 turns it off), ``detected_scale_rate_threshold`` 5 (largest scale
     change of a local affinity), ``refit`` true, ``force_seed_mnn`` true (only mutual NN seed). It runs on the
     device of its inputs.
+
+    ``no_seed_fallback`` (false) is this matcher's: true keeps kornia's (and the reference code's) answer for a
+    pair where no seed survives, every match with a ratio below sqrt(0.95). Localization matches many pairs that
+    do not overlap, where that answer is about a thousand wrong matches: on the embedded scene it took the night
+    queries from 70 / 80 / 80 to 40 / 40 / 40 (docs/usage.md).
     """
 
     default_conf = {"area_ratio": 100, "search_expansion": 4, "ransac_iters": 128, "min_inliers": 6,
                     "min_confidence": 200, "orientation_difference_threshold": 30, "scale_rate_threshold": 1.5,
-                    "detected_scale_rate_threshold": 5, "refit": True, "force_seed_mnn": True}
+                    "detected_scale_rate_threshold": 5, "refit": True, "force_seed_mnn": True,
+                    "no_seed_fallback": False}
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1", "image_size0", "image_size1"]
 
     def _init(self, conf):
         for key, value in conf.items():
-            if key in ("refit", "force_seed_mnn"):
+            if key in ("refit", "force_seed_mnn", "no_seed_fallback"):
                 if not isinstance(value, bool):
                     raise ConfigError(f"adalam.{key} must be true or false, got {value!r}")
             elif value is None and key in GEOMETRY_INPUTS:
@@ -113,7 +140,7 @@ class AdaLAM(BaseModel):
             idx, confidence = filter_matches(
                 config, data["keypoints0"][k], data["keypoints1"][k], cands.matches0[k], ratio_sq[k],
                 cands.mutual[k], data["image_size0"][k], data["image_size1"][k],
-                *(None if v is None else v[k] for v in geometry.values()))
+                *(None if v is None else v[k] for v in geometry.values()), self.conf["no_seed_fallback"])
             matches0[k, idx[:, 0]] = idx[:, 1]
             scores0[k, idx[:, 0]] = confidence.to(scores0.dtype)
         return {"matches0": matches0, "matching_scores0": scores0}

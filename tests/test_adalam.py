@@ -11,8 +11,9 @@ import matchers
 from loc_pipeline import config, dump, extract, match
 from loc_pipeline.datasets import strecha
 from loc_pipeline.formats.io import names_to_pair
-from matchers.adalam import AdaLAM, MissingGeometryError
+from matchers.adalam import KORNIA_KEYS, AdaLAM, MissingGeometryError
 from matchers.base import ConfigError
+from matchers.candidates import nearest_neighbors
 from matchers.training import adalam_eval
 from matchers.training.data import read_pairs, write_pairs
 
@@ -105,14 +106,34 @@ def test_match_stage_runs_adalam_and_names_the_missing_key(fountain, tmp_path):
         match.main(config.matcher_conf("AdaLAM"), pairs, features, tmp_path / "m2.h5")
 
 
-@pytest.mark.parametrize("n0", [0, 1, 5])
-def test_small_inputs_give_valid_outputs(n0):
+def random_pair(n0: int, n1: int) -> dict:
     g = torch.Generator().manual_seed(0)
-    data = {f"{k}{i}": v for i, n in enumerate((n0, 50)) for k, v in {
+    return {f"{k}{i}": v for i, n in enumerate((n0, n1)) for k, v in {
         "keypoints": torch.rand(1, n, 2, generator=g) * 400,
         "descriptors": torch.nn.functional.normalize(torch.randn(1, 128, n, generator=g), dim=1),
         "scales": torch.rand(1, n, generator=g) * 5 + 1, "oris": torch.rand(1, n, generator=g) * 360,
         "image_size": torch.tensor([[640.0, 480.0]])}.items()}
+
+
+def test_a_pair_without_seeds_has_no_matches_unless_kornias_fallback_is_asked_for():
+    data = random_pair(400, 400)
+    assert (AdaLAM()(data)["matches0"] == -1).all()
+    out = AdaLAM({"no_seed_fallback": True})(data)
+    cands = nearest_neighbors(data["descriptors0"], data["descriptors1"])
+    sq = cands.sq_dist0[0]
+    expected = torch.where(sq[:, 0] <= 0.95 * sq[:, 1], cands.matches0[0], -1)
+    assert (expected > -1).sum() > 50
+    assert torch.equal(out["matches0"][0], expected)
+
+
+def test_a_real_pair_is_the_same_with_or_without_the_fallback(fountain):
+    assert torch.equal(AdaLAM()(fountain["data"])["matches0"],
+                       AdaLAM({"no_seed_fallback": True})(fountain["data"])["matches0"])
+
+
+@pytest.mark.parametrize("n0", [0, 1, 5])
+def test_small_inputs_give_valid_outputs(n0):
+    data = random_pair(n0, 50)
     out = AdaLAM()(data)
     assert out["matches0"].shape == (1, n0) and out["matches0"].dtype == torch.long
     assert ((out["matches0"] >= -1) & (out["matches0"] < 50)).all()
@@ -123,10 +144,10 @@ def test_small_inputs_give_valid_outputs(n0):
 def test_defaults_are_kornias_and_bad_values_are_refused():
     from kornia.feature.adalam import get_adalam_default_config
     kornia = get_adalam_default_config()
-    assert AdaLAM.default_conf == {k: kornia[k] for k in AdaLAM.default_conf}
-    assert set(kornia) - set(AdaLAM.default_conf) == {"device"}
+    assert AdaLAM.default_conf == {**{k: kornia[k] for k in KORNIA_KEYS}, "no_seed_fallback": False}
+    assert set(kornia) - set(KORNIA_KEYS) == {"device"}
     for bad in ({"min_inliers": 0}, {"refit": 1}, {"area_ratio": None}, {"ransac_iters": 1.5},
-                {"min_confidence": "high"}):
+                {"min_confidence": "high"}, {"no_seed_fallback": "yes"}):
         with pytest.raises(ConfigError, match=f"adalam.{next(iter(bad))}"):
             AdaLAM(bad)
     with pytest.raises(ConfigError, match="valid keys"):

@@ -1,5 +1,6 @@
 # Aachen Day-Night v1.0: SIFT + AdaLAM, kornia's handcrafted filter of every 1-NN match by local affine models on
-# the keypoints' scales and orientations, no weights (--matcher AdaLAM); kornia's defaults written out.
+# the keypoints' scales and orientations, no weights (--matcher AdaLAM); kornia's defaults written out, and no
+# matches for a pair where no seed survives.
 # python -m loc_pipeline.localize --config configs/aachen/sift_adalam.yaml --pairs-loc datasets/aachen/pairs-query-netvlad50.txt
 extends: base.yaml
 matcher:
@@ -14,3 +15,4 @@ matcher:
   detected_scale_rate_threshold: 5
   refit: true
   force_seed_mnn: true                   # only mutual nearest neighbours seed
+  no_seed_fallback: false                # no seed: no matches (true: kornia's ratio-test matches)

@@ -59,7 +59,7 @@ def adalam_mask(pair: dict, conf: dict) -> np.ndarray:
     ratio = torch.from_numpy(pair["ratios"].reshape(n).astype(np.float32))
     idx, _ = filter_matches(kornia_config(conf, torch.device("cpu")), torch.from_numpy(k0), torch.from_numpy(k1),
                             torch.arange(n), ratio.square(), torch.from_numpy(pair["mutuals"].reshape(n) > 0.5),
-                            size0, size1, *oris, *scales)
+                            size0, size1, *oris, *scales, conf["no_seed_fallback"])
     keep[idx[:, 0].numpy()] = True
     return keep
 
