@@ -2,7 +2,8 @@
 
 Nearest-neighbour candidates → coordinates normalized with the intrinsics ``K0``/``K1`` when given (COLMAP
 pixel convention, as pycolmap's ``calibration_matrix()``), else with pseudo-intrinsics from the image size →
-network → inlier decision → optional RANSAC post-step. ``matches0`` are the kept candidates;
+network → inlier decision → optional RANSAC post-step (``ransac``: ``opencv``, ``pycolmap``,
+``prosac`` or ``magsac``, :mod:`matchers.estimators`). ``matches0`` are the kept candidates;
 ``matching_scores0`` a confidence in [0, 1].
 
 The candidates are hloc's ``nearest_neighbor`` rule under the conf's ``ratio_threshold`` and
@@ -21,18 +22,21 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 
 from .base import BaseModel, ConfigError, UserError
 from .candidates import Candidates, candidate_mask, nearest_neighbors
+from .estimators import ransac_filter
 from .nets.geometry import normalize_keypoints, pseudo_intrinsics
 from .nets._checkpoint import read_meta
 from .protocol import RANSAC_THRESHOLD, RATIO_THRESHOLD, WIDE_RATIO_THRESHOLD
 from .side import candidate_quantities, check_side, needs_geometry, num_channels, side_channels
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+POST_STEPS = ("opencv", "pycolmap", "prosac", "magsac")
+"""The estimators of the optional post-step (``ransac``, :mod:`matchers.estimators`): ``opencv`` is OpenCV's RANSAC;
+``prosac`` samples the kept matches in the order of the decision's confidence."""
 
 PRUNER_CONF = {
     "weights": "bundled",
@@ -133,25 +137,6 @@ def normalized_coordinates(data: dict, i: str):
     return normalize_keypoints(kpts, K), "pseudo_intrinsics"
 
 
-def ransac_filter(x0: np.ndarray, x1: np.ndarray, method: str, threshold: float) -> np.ndarray:
-    """Inlier mask of an essential matrix fitted to calibrated points; all False when it cannot fit."""
-    keep = np.zeros(len(x0), bool)
-    if len(x0) < 5:
-        return keep
-    if method == "opencv":
-        try:
-            E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=threshold)
-        except cv2.error:
-            return keep
-        return keep if E is None or mask is None else mask.ravel().astype(bool)
-    import pycolmap
-    cam = pycolmap.Camera(model="PINHOLE", width=2, height=2, params=[1.0, 1.0, 0.0, 0.0])
-    opts = pycolmap.RANSACOptions()
-    opts.max_error = threshold
-    ret = pycolmap.estimate_essential_matrix(x0.astype(np.float64), x1.astype(np.float64), cam, cam, opts)
-    return keep if ret is None else np.asarray(ret["inlier_mask"], bool)
-
-
 @dataclass
 class Pruned:
     """A pruner's decision on B sets of N correspondences (:meth:`PrunerMatcher.prune`); every field is (B, N)."""
@@ -178,8 +163,9 @@ class PrunerMatcher(BaseModel):
     def _init(self, conf):
         if conf["small_input"] not in ("none", "nn"):
             raise ConfigError(f"{self.weights_name}.small_input must be 'none' or 'nn', got {conf['small_input']!r}")
-        if conf["ransac"] not in (None, "opencv", "pycolmap"):
-            raise ConfigError(f"{self.weights_name}.ransac must be null, 'opencv' or 'pycolmap', got {conf['ransac']!r}")
+        if conf["ransac"] not in (None,) + POST_STEPS:
+            raise ConfigError(f"{self.weights_name}.ransac must be null, 'opencv', 'pycolmap', 'prosac' or 'magsac', "
+                              f"got {conf['ransac']!r}")
         path = resolve_weights(self.weights_name, conf)
         if path is not None and not path.exists():
             raise MissingWeightsError(
@@ -243,16 +229,18 @@ class PrunerMatcher(BaseModel):
             out = self.net(**inputs)
         inliers, confidence = self.decide(out)
         if self.conf["ransac"]:
-            inliers = torch.stack([self._ransac(xs[g, 0], inlier) for g, inlier in enumerate(inliers)])
+            inliers = torch.stack([self._ransac(xs[g, 0], inlier, confidence[g]) for g, inlier in enumerate(inliers)])
         return Pruned(inliers, confidence.float(), self.score(out).float(), out)
 
-    def _ransac(self, xs: torch.Tensor, inlier: torch.Tensor) -> torch.Tensor:
-        """The inliers of an essential-matrix RANSAC among ``inlier`` (fewer than 5 are kept as they are)."""
+    def _ransac(self, xs: torch.Tensor, inlier: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+        """The inliers of an essential-matrix estimator among ``inlier`` (fewer than 5 are kept as they are);
+        ``prosac`` samples them in the order of their ``confidence``."""
         if inlier.sum() < 5:
             return inlier
         sel = torch.nonzero(inlier).squeeze(1)
         pts = xs[sel].double().cpu().numpy()
-        ok = ransac_filter(pts[:, :2], pts[:, 2:], self.conf["ransac"], self.conf["ransac_threshold"])
+        ok = ransac_filter(pts[:, :2], pts[:, 2:], self.conf["ransac"], self.conf["ransac_threshold"],
+                           confidence[sel].float().cpu().numpy())
         kept = torch.zeros_like(inlier)
         kept[sel[torch.from_numpy(ok).to(sel.device)]] = True
         return kept

@@ -1,0 +1,85 @@
+"""Essential matrices from calibrated correspondences by a named robust estimator: the relative-pose evaluator's
+pose and the pruners' optional post-step.
+
+``ransac``: OpenCV's RANSAC (``cv2.RANSAC``, the OANet protocol). ``prosac``: OpenCV USAC with the PROSAC sampler,
+which draws its first samples among the best-ranked correspondences and widens the pool as it goes, so a good
+ranking (a pruner's confidence, Lowe's ratio) finds the model in fewer samples; the points go to OpenCV sorted by
+the caller's ``confidence`` and the mask comes back in the caller's order. ``magsac``: OpenCV USAC's MAGSAC++
+(scored over a range of noise scales up to ten times the threshold, sigma-consensus local optimization).
+``pycolmap``: pycolmap's LO-RANSAC. Every OpenCV method gets the identity camera, ``prob`` 0.999 and at most 1,000
+iterations (OpenCV's RANSAC default; USAC's own default is 5,000); the threshold is in calibrated units for all:
+OpenCV compares it with the Sampson distance (USAC divides it by the mean focal length, 1 here), pycolmap's
+``max_error`` is divided by the focal length of its unit camera. USAC seeds its own generator (state 0) on every
+call, so ``prosac`` and ``magsac`` are deterministic; ``ransac`` draws from ``cv2.setRNGSeed``'s generator.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .base import ConfigError
+from .protocol import RANSAC_THRESHOLD
+
+METHODS = ("ransac", "prosac", "magsac", "pycolmap")
+OPENCV_FLAGS = {"ransac": cv2.RANSAC, "prosac": cv2.USAC_PROSAC, "magsac": cv2.USAC_MAGSAC}
+ALIASES = {"opencv": "ransac"}
+"""Other names of a method: the pruners' ``ransac: opencv`` is OpenCV's RANSAC."""
+MAX_ITERS = 1000
+PROB = 0.999
+
+
+def check_method(method: str, key: str = "estimator") -> str:
+    """The canonical name of estimator ``method``; a ConfigError naming ``key`` and the choices otherwise."""
+    name = ALIASES.get(method, method)
+    if name not in METHODS:
+        raise ConfigError(f"{key} must be one of {', '.join(METHODS)}, got {method!r}")
+    return name
+
+
+def fit_essential(x0: np.ndarray, x1: np.ndarray, method: str = "ransac", threshold: float = RANSAC_THRESHOLD,
+                  confidence: np.ndarray | None = None, prob: float = PROB, retries: int = 1):
+    """(E, inlier mask (N,) bool) of an essential matrix fitted to calibrated points (N, 2) by ``method``, or
+    (None, all False) when it cannot fit. E is OpenCV's stack of 3×3 solutions (several for ``ransac``) or
+    pycolmap's one. ``confidence`` (N,), larger = better, orders the points for ``prosac`` (given order without
+    it). An OpenCV call that raises (OpenCV 5 on a degenerate minimal sample) is tried ``retries`` times, the
+    generator advanced."""
+    method = check_method(method)
+    none = (None, np.zeros(len(x0), bool))
+    if len(x0) < 5:
+        return none
+    if method == "pycolmap":
+        return _pycolmap(x0, x1, threshold) or none
+    order = None
+    if method == "prosac" and confidence is not None:
+        order = np.argsort(-np.asarray(confidence, np.float64).reshape(-1), kind="stable")
+        x0, x1 = x0[order], x1[order]
+    E = mask = None
+    for _ in range(max(1, retries)):
+        try:
+            E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=OPENCV_FLAGS[method], prob=prob,
+                                           threshold=threshold, maxIters=MAX_ITERS)
+            break
+        except cv2.error:
+            E = mask = None
+    if E is None or mask is None or E.size == 0 or E.shape[0] % 3:
+        return none
+    keep = mask.ravel().astype(bool)
+    if order is not None:
+        keep = keep[np.argsort(order)]
+    return E, keep
+
+
+def _pycolmap(x0: np.ndarray, x1: np.ndarray, threshold: float):
+    import pycolmap
+    cam = pycolmap.Camera(model="PINHOLE", width=2, height=2, params=[1.0, 1.0, 0.0, 0.0])
+    opts = pycolmap.RANSACOptions()
+    opts.max_error = threshold
+    ret = pycolmap.estimate_essential_matrix(x0.astype(np.float64), x1.astype(np.float64), cam, cam, opts)
+    return None if ret is None else (np.asarray(ret["E"], np.float64), np.asarray(ret["inlier_mask"], bool))
+
+
+def ransac_filter(x0: np.ndarray, x1: np.ndarray, method: str, threshold: float,
+                  confidence: np.ndarray | None = None) -> np.ndarray:
+    """Inlier mask of an essential matrix fitted to calibrated points by ``method`` (:func:`fit_essential`;
+    ``opencv`` is ``ransac``); all False when it cannot fit."""
+    return fit_essential(x0, x1, method, threshold, confidence)[1]
