@@ -11,7 +11,10 @@ NN-ratio (0.8, mutual) keeps, as the localization configs' pre-filter does (``da
 a dump with ``ratios1``); recall is still counted against every ground-truth inlier of the 1-NN set, and a pair
 with fewer candidates than the network accepts keeps them all (the matcher's ``small_input: nn``).
 ``--candidates union`` runs the networks on every 1-NN match and also keeps the NN-ratio (0.8, mutual) matches
-whatever they decide (measured, not a matcher option: ``docs/results.md``).
+whatever they decide (measured, not a matcher option: ``docs/results.md``). ``--estimator prosac|magsac``
+fits the poses with OpenCV USAC instead of RANSAC (:mod:`matchers.estimators`); ``--oracle`` adds the estimator on
+the GT-consistent 1-NN matches and each method's share of the headroom above NN-ratio (0.8, mutual) that it
+closes; ``--candidate-recall`` prints how many of the GT-consistent 1-NN matches each kind of candidates holds.
 """
 from __future__ import annotations
 
@@ -66,19 +69,22 @@ def load_model(name: str, weights: str | Path | None = None, candidates: str = "
 
 def predict(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch.Tensor]) -> dict:
     """The matcher's decision on one pair (N, 4) with its side ``quantities`` (N,): inlier ``mask``, ê and the
-    network's ``scores`` (larger = more likely an inlier) for the non-RANSAC decomposition."""
+    network's ``scores`` (larger = more likely an inlier) for the non-RANSAC decomposition, the decision's
+    ``confidence`` (the order PROSAC samples in)."""
     pruned = model.prune(torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None],
                          {k: v[None] for k, v in quantities.items()})
     return {"mask": pruned.inliers[0].cpu().numpy(), "E": pruned.outputs["essential"][0].double().cpu().numpy(),
-            "scores": pruned.score[0].double().cpu().numpy()}
+            "scores": pruned.score[0].double().cpu().numpy(), "confidence": pruned.confidence[0].double().cpu().numpy()}
 
 
 def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
                    rng: np.random.Generator | None = None, decision: str = "residual",
-                   candidates: str = "nn", side=()) -> list[dict]:
+                   candidates: str = "nn", side=(), estimator: str = "ransac") -> list[dict]:
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC) of one matcher (:func:`pruner`), or of a bare
     network (one being trained, fed the side cues ``side``), which then decides as matcher ``name`` with
-    ``decision``."""
+    ``decision``. The pose with "RANSAC" is ``estimator``'s (:mod:`matchers.estimators`); ``prosac`` samples the
+    kept matches in the order of the decision's confidence (of their ratio where the set is too small for the
+    network)."""
     if not isinstance(model, PrunerMatcher):
         conf = {"decision": decision} if name == "lecot" else {}
         model = matchers.get(name).around(model, {**conf, "side": list(side)})
@@ -93,14 +99,15 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
         if len(xs) >= model.net.min_points:
             pr = predict(model, xs, pair_quantities(p, idx))
         else:
-            pr = {"mask": np.ones(len(xs), bool), "E": None}
+            pr = {"mask": np.ones(len(xs), bool), "E": None, "confidence": -p["ratios"].reshape(-1)[idx]}
         if candidates == "union":
             pr["mask"] = pr["mask"] | candidate_mask(p, "ratio-mutual")[idx]
-        rows.append(_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates in ("ratio-mutual", "wide")))
+        rows.append(_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates in ("ratio-mutual", "wide"),
+                         estimator=estimator))
     return rows
 
 
-def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool) -> dict:
+def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool, estimator: str = "ransac") -> dict:
     """One pair's P/R (recall against every GT inlier of the 1-NN set when ``relative``) and pose errors."""
     if relative:
         tp = float(np.sum(pr["mask"] & (ys < GT_INLIER_THRESHOLD)))
@@ -115,40 +122,125 @@ def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool) -> dict
         eq, et = metrics.eval_nondecompose(xs[:, :2], xs[:, 2:], pr["E"], dR, dt, pr["scores"])
         row.update(err_q_noransac=eq, err_t_noransac=et)
     if ransac:
-        eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=pr["mask"])
+        eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=pr["mask"], method=estimator,
+                                        confidence=pr["confidence"])
         row.update(err_q_ransac=eq, err_t_ransac=et)
     return row
 
 
-def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: bool = False) -> list[dict]:
+def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: bool = False,
+                      estimator: str = "ransac") -> list[dict]:
     """NN (+ ratio test, + mutual check) + RANSAC rows; the mask is all correspondences, or those hloc's
-    ``nearest_neighbor`` keeps with ``ratio_threshold: ratio`` and ``do_mutual_check: mutual``."""
+    ``nearest_neighbor`` keeps with ``ratio_threshold: ratio`` and ``do_mutual_check: mutual``. ``estimator``
+    fits the pose (``prosac`` samples by ascending ratio, best first)."""
     rows = []
     for p in pairs:
-        xs = p["xs"].reshape(-1, 4)
         ys = p["ys"].reshape(-1)
         if ratio is None and not mutual:
-            mask = np.ones(len(xs), bool)
+            mask = np.ones(len(ys), bool)
         else:
             mask = stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), ratio, mutual)
         prec, rec = metrics.precision_recall(mask, ys)
-        eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask)
+        eq, et = _pose(p, mask, estimator)
         rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et})
     return rows
 
 
-def markdown_table(results: list[tuple[str, dict]], num_pairs: int) -> str:
-    """Markdown table of summarize() results; '—' where a metric does not apply."""
-    head = ("| method | precision | recall | F-score | mAP5° RANSAC | mAP20° RANSAC | mAP5° no RANSAC | "
-            "mAP20° no RANSAC |\n|---|---|---|---|---|---|---|---|")
-    lines = [head]
+def evaluate_oracle(pairs: list[dict], estimator: str = "ransac") -> list[dict]:
+    """Rows of the estimator on the GT-consistent 1-NN matches (``ys < GT_INLIER_THRESHOLD``): what a perfect pruner
+    of the 1-NN set hands it, the ceiling of every pruner on these candidates."""
+    rows = []
+    for p in pairs:
+        eq, et = _pose(p, p["ys"].reshape(-1) < GT_INLIER_THRESHOLD, estimator)
+        rows.append({"err_q_ransac": eq, "err_t_ransac": et})
+    return rows
+
+
+def _pose(p: dict, mask: np.ndarray, estimator: str) -> tuple[float, float]:
+    """(err_q, err_t) of ``estimator`` on a pair's masked 1-NN matches, ranked by ascending ratio for ``prosac``."""
+    xs = p["xs"].reshape(-1, 4)
+    return metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask,
+                                  method=estimator, confidence=-p["ratios"].reshape(-1))
+
+
+RECALL_KINDS = ("nn", "wide", "ratio-mutual")
+
+
+def candidate_recall(pairs: list[dict]) -> dict[str, dict]:
+    """For each kind of candidates (nn, wide, ratio-mutual): the share of a pair's GT-consistent 1-NN matches it
+    contains (``recall``, averaged over the pairs that have any), candidates and GT-consistent ones per pair, and
+    the GT-consistent share of the candidates (``inlier_share``, averaged over pairs). A kind the dump cannot
+    select (ratio-mutual without ``ratios1``) is left out."""
+    out = {}
+    for kind in RECALL_KINDS:
+        recall, count, inliers, share = [], [], [], []
+        try:
+            masks = [candidate_mask(p, kind) for p in pairs]
+        except ValueError:
+            continue
+        for p, mask in zip(pairs, masks):
+            gt = p["ys"].reshape(-1) < GT_INLIER_THRESHOLD
+            hit = float(np.sum(mask & gt))
+            if gt.any():
+                recall.append(hit / float(gt.sum()))
+            count.append(float(mask.sum()))
+            inliers.append(hit)
+            share.append(hit / max(float(mask.sum()), 1.0))
+        out[kind] = {"recall": float(np.mean(recall)) if recall else 0.0, "pairs": len(recall),
+                     "candidates": float(np.mean(count)), "inliers": float(np.mean(inliers)),
+                     "inlier_share": float(np.mean(share))}
+    return out
+
+
+def recall_table(stats: dict[str, dict], num_pairs: int) -> str:
+    """Markdown table of :func:`candidate_recall`."""
+    lines = ["| candidates | per pair | GT-consistent per pair | recall of the GT-consistent 1-NN | GT-consistent share |",
+             "|---|---|---|---|---|"]
+    for kind, s in stats.items():
+        lines.append(f"| {kind} | {s['candidates']:.1f} | {s['inliers']:.1f} | {100 * s['recall']:.2f} | "
+                     f"{100 * s['inlier_share']:.2f} |")
+    pairs = min((s["pairs"] for s in stats.values()), default=0)
+    lines.append(f"\n{num_pairs} pairs ({pairs} with a GT-consistent 1-NN match); recall and share in %.")
+    return "\n".join(lines)
+
+
+ESTIMATOR_LABELS = {"ransac": "RANSAC", "prosac": "PROSAC", "magsac": "MAGSAC"}
+"""The estimators the evaluator offers (``--estimator``), as its rows and columns name them."""
+
+
+def markdown_table(results: list[tuple[str, dict]], num_pairs: int, estimator: str = "ransac",
+                   headroom: dict[str, float] | None = None) -> str:
+    """Markdown table of summarize() results; '—' where a metric does not apply. The pose columns name the
+    ``estimator``; ``headroom`` (a share per method name) adds the "headroom closed" column."""
+    est = ESTIMATOR_LABELS[estimator]
+    head = (f"| method | precision | recall | F-score | mAP5° {est} | mAP20° {est} | mAP5° no RANSAC | "
+            "mAP20° no RANSAC |" + (" headroom closed (mAP5°) |" if headroom is not None else ""))
+    lines = [head, "|---" * (8 + (headroom is not None)) + "|"]
     for name, s in results:
         def f(k):
             return f"{100 * s[k]:.2f}" if k in s else "—"
-        lines.append(f"| {name} | {f('precision')} | {f('recall')} | {f('fscore')} | {f('mAP5_ransac')} | "
-                     f"{f('mAP20_ransac')} | {f('mAP5_noransac')} | {f('mAP20_noransac')} |")
-    lines.append(f"\n{num_pairs} pairs; values in %.")
+        row = (f"| {name} | {f('precision')} | {f('recall')} | {f('fscore')} | {f('mAP5_ransac')} | "
+               f"{f('mAP20_ransac')} | {f('mAP5_noransac')} | {f('mAP20_noransac')} |")
+        if headroom is not None:
+            row += f" {100 * headroom[name]:.1f} |" if name in headroom else " — |"
+        lines.append(row)
+    lines.append(f"\n{num_pairs} pairs; values in %." + (f" Pose by {est} (matchers.estimators)."
+                                                          if estimator != "ransac" else ""))
+    if headroom is not None:
+        lines.append(f"Headroom closed: (method − {NN_RATIO_MUTUAL}) / (oracle − {NN_RATIO_MUTUAL}) at mAP5° "
+                     f"{est}, in %.")
     return "\n".join(lines)
+
+
+def headroom_closed(results: list[tuple[str, dict]], estimator: str = "ransac") -> dict[str, float]:
+    """Each method's share of the mAP5° gap between NN-ratio(0.8, mutual) and the oracle that it closes; empty
+    without both rows or when the oracle is no better."""
+    by_name = dict(results)
+    base, oracle = (by_name.get(baseline_label(n, estimator)) for n in (NN_RATIO_MUTUAL, ORACLE))
+    if base is None or oracle is None or oracle["mAP5_ransac"] <= base["mAP5_ransac"]:
+        return {}
+    gap = oracle["mAP5_ransac"] - base["mAP5_ransac"]
+    return {name: (s["mAP5_ransac"] - base["mAP5_ransac"]) / gap for name, s in results if "mAP5_ransac" in s}
 
 
 def main(argv=None) -> int:
@@ -166,15 +258,25 @@ def main(argv=None) -> int:
     p.add_argument("--candidates", choices=CANDIDATES, default="nn",
                    help="what the networks see: every 1-NN correspondence (nn, the OANet protocol), only those that "
                         f"pass hloc's ratio test ({RATIO_THRESHOLD:g}, both ways) and the mutual check (ratio-mutual), "
-                        "or every 1-NN correspondence with the ratio-mutual ones kept whatever the network says "
-                        "(union)")
+                        "every 1-NN correspondence with the ratio-mutual ones kept whatever the network says "
+                        "(union), or those up to the loose ratio without the mutual check (wide)")
+    p.add_argument("--estimator", choices=tuple(ESTIMATOR_LABELS), default="ransac",
+                   help="the pose estimator (matchers.estimators): OpenCV RANSAC, or USAC's PROSAC (networks' matches "
+                        "sampled by their confidence, the baselines' by ascending ratio) or MAGSAC++")
+    p.add_argument("--oracle", action="store_true",
+                   help=f"add the row '{ORACLE}' (the estimator on the 1-NN matches with ys < "
+                        f"{GT_INLIER_THRESHOLD:g}) and the column 'headroom closed'")
+    p.add_argument("--candidate-recall", action="store_true",
+                   help="also print the share of the GT-consistent 1-NN matches each kind of candidates contains")
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
     jobs = [(name, a.weights[i] if a.weights else None) for i, name in enumerate(a.model)]
     if not a.no_baselines:
         jobs += [(baseline, None) for baseline in BASELINES]
-    spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads, a.candidates)
+    if a.oracle:
+        jobs.append((ORACLE, None))
+    spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads, a.candidates, a.estimator)
     if a.workers > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
@@ -184,7 +286,11 @@ def main(argv=None) -> int:
     else:
         done = [_run_job(j, spec) for j in jobs]
     results = [r for r in done if r is not None]
-    print(markdown_table(results, len(_load_pairs(a.data, a.max_pairs))))
+    pairs = _load_pairs(a.data, a.max_pairs)
+    headroom = headroom_closed(results, a.estimator) if a.oracle else None
+    print(markdown_table(results, len(pairs), a.estimator, headroom))
+    if a.candidate_recall:
+        print("\n" + recall_table(candidate_recall(pairs), len(pairs)))
     return 0
 
 
@@ -196,31 +302,39 @@ def _load_pairs(path, max_pairs, candidates: str = "nn"):
 
 NN_RATIO = f"NN-ratio({RATIO_THRESHOLD:g})"
 NN_RATIO_MUTUAL = f"NN-ratio({RATIO_THRESHOLD:g}, mutual)"
-BASELINES = {"NN + RANSAC": {}, f"{NN_RATIO} + RANSAC": {"ratio": RATIO_THRESHOLD},
-             f"{NN_RATIO_MUTUAL} + RANSAC": {"ratio": RATIO_THRESHOLD, "mutual": True}}
+BASELINES = {"NN": {}, NN_RATIO: {"ratio": RATIO_THRESHOLD}, NN_RATIO_MUTUAL: {"ratio": RATIO_THRESHOLD, "mutual": True}}
+ORACLE = "oracle (GT-consistent 1-NN)"
+
+
+def baseline_label(name: str, estimator: str = "ransac") -> str:
+    """The row name of baseline (or oracle) ``name`` under ``estimator``, e.g. 'NN-ratio(0.8, mutual) + RANSAC'."""
+    return f"{name} + {ESTIMATOR_LABELS[estimator]}"
 
 
 def _run_job(job, spec):
-    """One method (network or baseline) on the dump; returns (name, summary) or None if its weights are absent
-    (or, for the mutual NN-ratio baseline, the dump's reverse ratios)."""
-    (name, weights), (data, max_pairs, seed, ransac, threads, candidates) = job, spec
+    """One method (network, baseline or oracle) on the dump; returns (name, summary) or None if its weights are
+    absent (or, for the mutual NN-ratio baseline, the dump's reverse ratios)."""
+    (name, weights), (data, max_pairs, seed, ransac, threads, candidates, estimator) = job, spec
     if threads:
         torch.set_num_threads(threads)
-    if name in BASELINES:
-        needs = "ratio-mutual" if BASELINES[name].get("mutual") else "nn"
+    fixed = name in BASELINES or name == ORACLE
+    if fixed:
+        needs = "ratio-mutual" if BASELINES.get(name, {}).get("mutual") else "nn"
     else:
         needs = candidates
     try:
         pairs = _load_pairs(data, max_pairs, needs)
     except ValueError as e:
-        if name not in BASELINES:
+        if not fixed:
             raise
         print(f"skipping {name}: {e}", file=sys.stderr)
         return None
     cv2.setRNGSeed(seed)
     t0 = time.time()
-    if name in BASELINES:
-        rows = evaluate_baseline(pairs, **BASELINES[name])
+    if fixed:
+        rows = (evaluate_oracle(pairs, estimator) if name == ORACLE
+                else evaluate_baseline(pairs, **BASELINES[name], estimator=estimator))
+        name = baseline_label(name, estimator)
     else:
         model, _, decision = name.partition(":")
         try:
@@ -228,7 +342,7 @@ def _run_job(job, spec):
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
-        rows = evaluate_model(matcher, model, pairs, ransac=ransac, candidates=candidates)
+        rows = evaluate_model(matcher, model, pairs, ransac=ransac, candidates=candidates, estimator=estimator)
         if candidates == "ratio-mutual":
             name = f"{name} on {NN_RATIO_MUTUAL} candidates"
         elif candidates == "union":

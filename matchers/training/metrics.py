@@ -1,4 +1,5 @@
-"""OANet/CNe evaluation protocol (spec §6): pose errors, RANSAC and non-RANSAC decomposition, mAP, P/R/F.
+"""OANet/CNe evaluation protocol (spec §6): pose errors, RANSAC (or another estimator of
+:mod:`matchers.estimators`) and non-RANSAC decomposition, mAP, P/R/F.
 
 Every OpenCV call is guarded: a failure counts as a failed pair (err_q = π, err_t = π/2), because OpenCV 5's
 ``findEssentialMat`` raises on degenerate samples where OpenCV 4 returned None.
@@ -8,6 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from matchers.estimators import fit_essential
 from matchers.protocol import GT_INLIER_THRESHOLD, RANSAC_THRESHOLD
 
 FAIL = (np.pi, np.pi / 2)
@@ -64,33 +66,31 @@ def _recover_pose(E, p1, p2, mask=None):
 
 
 def find_essential(p1: np.ndarray, p2: np.ndarray, threshold: float = RANSAC_THRESHOLD, prob: float = 0.999,
-                   retries: int = 5):
-    """cv2.findEssentialMat on normalized points (K = I, RANSAC); (E stack, mask) or (None, None).
+                   retries: int = 5, method: str = "ransac", confidence: np.ndarray | None = None):
+    """E by ``method`` (:func:`matchers.estimators.fit_essential`: K = I; ``confidence`` orders the points for
+    ``prosac``) on normalized points; (E stack, uint8 mask (N, 1)) or (None, None).
 
     OpenCV 5 aborts the whole RANSAC when one minimal sample is degenerate (solvePoly assertion); the call is
     retried, with the RNG advanced, up to ``retries`` times before the pair counts as a failure.
     """
-    E = mask = None
-    for _ in range(max(1, retries)):
-        try:
-            E, mask = cv2.findEssentialMat(p1, p2, np.eye(3), method=cv2.RANSAC, prob=prob, threshold=threshold)
-            break
-        except cv2.error:
-            E = mask = None
-    if E is None or E.size == 0 or E.shape[0] % 3:
+    E, keep = fit_essential(p1, p2, method, threshold, confidence, prob, retries)
+    if E is None:
         return None, None
-    return E, mask
+    return E, keep.astype(np.uint8).reshape(-1, 1)
 
 
-def eval_decompose(p1s, p2s, dR, dt, mask=None, threshold: float = RANSAC_THRESHOLD, prob: float = 0.999):
-    """RANSAC E on the masked points, recoverPose per 3×3 candidate keeping most inliers → (err_q, err_t)."""
+def eval_decompose(p1s, p2s, dR, dt, mask=None, threshold: float = RANSAC_THRESHOLD, prob: float = 0.999,
+                   method: str = "ransac", confidence: np.ndarray | None = None):
+    """E by ``method`` on the masked points (``confidence``, over all points, orders them for ``prosac``),
+    recoverPose per 3×3 candidate keeping most inliers → (err_q, err_t)."""
     p1s = np.ascontiguousarray(p1s, np.float64)
     p2s = np.ascontiguousarray(p2s, np.float64)
     if mask is not None:
         p1s, p2s = p1s[mask], p2s[mask]
+        confidence = None if confidence is None else np.asarray(confidence).reshape(-1)[mask]
     if len(p1s) < 5:
         return FAIL
-    E, inl = find_essential(p1s, p2s, threshold, prob)
+    E, inl = find_essential(p1s, p2s, threshold, prob, method=method, confidence=confidence)
     if E is None:
         return FAIL
     best, R, t = 0, None, None
