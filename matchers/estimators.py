@@ -4,10 +4,12 @@ pose and the pruners' optional post-step.
 ``ransac``: OpenCV's RANSAC (``cv2.RANSAC``, the OANet protocol). ``prosac``: OpenCV USAC with the PROSAC sampler,
 which draws its first samples among the best-ranked correspondences and widens the pool as it goes, so a good
 ranking (a pruner's confidence, Lowe's ratio) finds the model in fewer samples; the points go to OpenCV sorted by
-the caller's ``confidence`` and the mask comes back in the caller's order. ``magsac``: OpenCV USAC's MAGSAC++
+the caller's ``confidence`` and the mask comes back in the caller's order (OpenCV's PROSAC also stops early once
+the best-ranked min(N/2, 100) or more points hold enough inliers for its confidence, so a ranking that puts a
+wrong but consistent group first can end it on that group). ``magsac``: OpenCV USAC's MAGSAC++
 (scored over a range of noise scales up to ten times the threshold, sigma-consensus local optimization).
 ``pycolmap``: pycolmap's LO-RANSAC. Every OpenCV method gets the identity camera, ``prob`` 0.999 and at most 1,000
-iterations (OpenCV's RANSAC default; USAC's own default is 5,000); the threshold is in calibrated units for all:
+iterations (findEssentialMat's default; UsacParams' is 5,000); the threshold is in calibrated units for all:
 OpenCV compares it with the Sampson distance (USAC divides it by the mean focal length, 1 here), pycolmap's
 ``max_error`` is divided by the focal length of its unit camera. USAC seeds its own generator (state 0) on every
 call, so ``prosac`` and ``magsac`` are deterministic; ``ransac`` draws from ``cv2.setRNGSeed``'s generator.
