@@ -29,6 +29,7 @@ from .base import BaseModel, ConfigError, UserError
 from .candidates import Candidates, candidate_mask, nearest_neighbors
 from .nets.geometry import normalize_keypoints, pseudo_intrinsics
 from .nets._checkpoint import read_meta
+from .nets.ngransac import NAMED_WEIGHTS, named_weights_path
 from .protocol import RANSAC_THRESHOLD, RATIO_THRESHOLD, WIDE_RATIO_THRESHOLD
 from .side import candidate_quantities, check_side, needs_geometry, num_channels, side_channels
 
@@ -74,10 +75,13 @@ def bundled_weights(name: str, candidates: str = "ratio-mutual") -> Path:
 
 
 def resolve_weights(name: str, conf: dict) -> Path | None:
-    """The weights file a pruner conf loads (``bundled`` resolved by its candidates); None for ``random``."""
+    """The weights file a pruner conf loads (``bundled`` resolved by its candidates, a name of NG-RANSAC's released
+    networks by ``matchers.nets.ngransac.named_weights_path`` for ``cne``); None for ``random``."""
     conf = {**PRUNER_CONF, **conf}
     if conf["weights"] == "random":
         return None
+    if name == "cne" and conf["weights"] in NAMED_WEIGHTS:
+        return named_weights_path(conf["weights"])
     return bundled_weights(name, candidate_kind(conf)) if conf["weights"] == "bundled" else Path(conf["weights"])
 
 

@@ -130,7 +130,7 @@ MATCHER = {
     "sift_lecot_paper.yaml": ("lecot-paper", {"name": "lecot", **PAPER, "decision": "residual",
                                               "inlier_threshold": 1e-4}),
     "sift_oanet.yaml": ("oanet", {"name": "oanet", **PRUNER, "inlier_threshold": 0.0}),
-    "sift_cne.yaml": ("cne", {"name": "cne", **PRUNER, "inlier_threshold": 0.0}),
+    "sift_cne.yaml": ("cne", {"name": "cne", **PRUNER, "inlier_threshold": None}),
 }
 """Each Aachen config's matcher section as it was written before, and the preset it equals."""
 

@@ -8,5 +8,5 @@ matcher:
   ratio_threshold: 0.8
   do_mutual_check: true
   small_input: nn
-  inlier_threshold: 0.0
+  inlier_threshold: null  # the weights' own rule: logit > 0 for CNe's weights
   ransac: null
