@@ -16,8 +16,9 @@ from .nets._checkpoint import load_strict, read_checkpoint
 from .nets.ngransac import NGRansacNet, is_official_state
 from .pruner import PRUNER_CONF, PrunerMatcher
 
-NGRANSAC_CUT = 0.0
-"""Default cut on ``log p + log N`` for NG-RANSAC's networks (``docs/nets.md``: chosen on hard20)."""
+NGRANSAC_CUT = -1.5
+"""Default cut on ``log p + log N`` for NG-RANSAC's networks: the best F-score of ``ngransac-rs-r1.00`` on every 1-NN
+match of the hard validation set hard20 (``docs/nets.md``); it keeps about 8 % of them there."""
 
 
 class CNe(PrunerMatcher):
