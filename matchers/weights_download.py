@@ -35,6 +35,9 @@ logger = logging.getLogger("matchers")
 
 CACHE_ENV = "LOC_PIPELINE_CACHE"
 BASE_URL_ENV = "LOC_PIPELINE_WEIGHTS_URL"
+LOCAL_DIR_ENV = "LOC_PIPELINE_WEIGHTS"
+"""A folder holding released files under their own names (an offline machine's copies): looked in first, each file
+verified by its hashes like a download."""
 RAW_URL = "https://raw.githubusercontent.com"
 CHUNK = 1 << 20
 TIMEOUT_S = 60.0
@@ -190,10 +193,18 @@ def download(name: str, entry: OfficialFile, dest: Path, base_url: str | None = 
 
 
 def official_weights(name: str, base_url: str | None = None, cache: Path | None = None) -> Path:
-    """The verified local file of official weights ``name`` (:data:`OFFICIAL`), downloaded on first use."""
+    """The verified local file of official weights ``name`` (:data:`OFFICIAL`): from ``$LOC_PIPELINE_WEIGHTS`` when
+    it holds the file, else the cache, downloaded on first use."""
     if name not in OFFICIAL:
         raise WeightsDownloadError(f"no official weights named {name!r}; known: {', '.join(OFFICIAL)}")
     entry = OFFICIAL[name]
+    local = os.environ.get(LOCAL_DIR_ENV)
+    if local and (Path(local) / entry.filename).is_file():
+        problem = mismatch(Path(local) / entry.filename, entry)
+        if problem is not None:
+            raise WeightsDownloadError(f"{Path(local) / entry.filename} (in ${LOCAL_DIR_ENV}) is not the released "
+                                       f"{name}: {problem}")
+        return Path(local) / entry.filename
     dest = Path(cache) if cache is not None else cache_dir()
     dest = dest / name / entry.filename
     if dest.exists():
