@@ -11,6 +11,7 @@ sampling probability for RANSAC's minimal sets, not an inlier logit. The input c
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any
 
