@@ -53,12 +53,14 @@ PRUNER_CONF = {
 weights file records (``meta.side``), none for a file that records none."""
 
 BUNDLED = {
-    "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth", "wide": "lecot.pth"},
+    "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth", "wide": "lecot_wide.pth"},
     "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth", "wide": "oanet_1nn.pth"},
     "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth", "wide": "cne_1nn.pth"},
 }
 """The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given a
-pre-filtered set (the localization default), ``nn`` where it sees every 1-NN match (the papers). A network whose
+pre-filtered set (the localization default), ``nn`` where it sees every 1-NN match (the papers), ``wide`` every
+1-NN match up to ratio 0.95 (``lecot_wide.pth`` records its side cues; OANet and CNe have no such file and use
+their 1-NN weights). A network whose
 weights won on both (model cards in ``matchers/weights/``) has one file for both."""
 
 

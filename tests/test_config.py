@@ -131,6 +131,9 @@ MATCHER = {
                                               "inlier_threshold": 1e-4}),
     "sift_oanet.yaml": ("oanet", {"name": "oanet", **PRUNER, "inlier_threshold": 0.0}),
     "sift_cne.yaml": ("cne", {"name": "cne", **PRUNER, "inlier_threshold": None}),
+    "sift_lecot_wide.yaml": ("lecot-wide", {"name": "lecot", **PRUNER, "ratio_threshold": 0.95,
+                                            "do_mutual_check": False, "decision": "residual_or_logit",
+                                            "inlier_threshold": 1e-4}),
 }
 """Each Aachen config's matcher section as it was written before, and the preset it equals."""
 

@@ -90,12 +90,31 @@ KITTI2_DUMP = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0
 KITTI2_DUMP_V2 = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0.5", "--night-seed", "2",
                                "--max-pairs", "200", "--workdir", "$RUNS/dumps/work",
                                "--out", "$RUNS/dumps/kitti2_val_v2.h5"), creates="$RUNS/dumps/kitti2_val_v2.h5")
+HARD20_DUMP = Step("dump", ("loc_pipeline.dump", *STRECHA, "--exclude", "castle-P19", "--night-fraction", "1",
+                            "--night-seed", "11", "--min-angle", "20", "--workdir", "$RUNS/dumps/work",
+                            "--out", "$RUNS/dumps/hard20.h5"), creates="$RUNS/dumps/hard20.h5")
+KITTI2_DUMP_V3 = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0.5", "--night-seed", "2",
+                               "--max-pairs", "200", "--workdir", "$RUNS/dumps/work",
+                               "--out", "$RUNS/dumps/kitti2_val_v3.h5"), creates="$RUNS/dumps/kitti2_val_v3.h5")
 EVAL = ("matchers.training.evaluate",)
 SEEDED = ("--threads", "1", "--seed", "0")
 
 
 def evaluate(key: str, data: str, models: tuple[str, ...], *args: str) -> Step:
     return Step(key, (*EVAL, "--model", *models, "--data", f"$RUNS/dumps/{data}", *args, *SEEDED))
+
+
+def headroom_steps(data: str) -> tuple[Step, ...]:
+    """The headroom table's rows on one dump: every pruner on both candidate kinds with RANSAC and PROSAC, the
+    baselines and the oracle, NG-RANSAC's released networks and AdaLAM."""
+    nets = ("lecot:residual_or_logit", "oanet", "cne")
+    steps = [evaluate(f"{kind} {est}", data, nets, "--candidates", kind, "--oracle", "--estimator", est,
+                      *(("--candidate-recall",) if kind == "wide" and est == "ransac" else ()))
+             for kind in ("ratio-mutual", "wide") for est in ("ransac", "prosac")]
+    steps.append(evaluate("ngransac", data, ("cne", "cne"), "--weights", "ngransac-rs-r1.00", "ngransac-rs-r0.80",
+                          "--candidates", "nn", "--no-baselines"))
+    steps.append(Step("adalam", ("matchers.training.adalam_eval", "--data", f"$RUNS/dumps/{data}")))
+    return tuple(steps)
 
 
 def sections() -> list[Section]:
@@ -155,6 +174,9 @@ def sections() -> list[Section]:
             KITTI2_DUMP, Step("amp", ("loc_pipeline.bench.amp", "--data", "$RUNS/dumps/kitti2_val.h5",
                                       "--every", "10", "--threads", "1"))), tables.render_amp, 8,
             needs=("../shared/data/train/kitti-2",)),
+        Section("headroom", "The headroom above NN-ratio: wide candidates, side information, estimators", (
+            HARD20_DUMP, KITTI2_DUMP_V3, *headroom_steps("hard20.h5"), *headroom_steps("kitti2_val_v3.h5")),
+            tables.render_evaluator_rows, 240, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
         Section("dumps", "Bundled weights on dumps of the pipeline's features", (
             KITTI2_DUMP_V2,
             evaluate("nn", "kitti2_val_v2.h5", PRUNERS, "--candidates", "nn"),
