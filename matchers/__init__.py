@@ -13,7 +13,8 @@ import types
 
 from .base import BaseModel, ConfigError
 
-_NOT_MATCHERS = {"base", "candidates", "nets", "protocol", "pruner", "side", "training", "weights"}
+_NOT_MATCHERS = {"base", "candidates", "estimators", "nets", "protocol", "pruner", "side", "training", "weights",
+                 "weights_download"}
 
 
 def available() -> list[str]:
