@@ -147,17 +147,28 @@ def planted_pair(seed=0):
             "descriptors1": torch.tensor(desc1.T, dtype=torch.float32)[None],
             "image_size0": torch.tensor([[640.0, 480.0]]), "image_size1": torch.tensor([[640.0, 480.0]]),
             "K0": torch.tensor(K, dtype=torch.float32)[None], "K1": torch.tensor(K, dtype=torch.float32)[None]}
+    scales = rng.uniform(2, 8, len(P))
+    oris = rng.uniform(0, 360, len(P))
+    data["scales0"] = torch.tensor(np.r_[scales, rng.uniform(2, 8, n_out)], dtype=torch.float32)[None]
+    data["oris0"] = torch.tensor(np.r_[oris, rng.uniform(0, 360, n_out)], dtype=torch.float32)[None]
+    data["scales1"] = torch.tensor(np.r_[scales * 1.05, rng.uniform(2, 8, n_amb + n_out)], dtype=torch.float32)[None]
+    data["oris1"] = torch.tensor(np.r_[(oris + 3) % 360, rng.uniform(0, 360, n_amb + n_out)], dtype=torch.float32)[None]
     return data, n_good, n_amb
 
 
-def test_a_wide_candidate_pruner_keeps_planted_inliers_beyond_ratio_08():
+@pytest.mark.parametrize("weights", ["bundled", "lecot.pth"])
+def test_a_wide_candidate_pruner_keeps_planted_inliers_beyond_ratio_08(weights):
+    """The bundled wide-candidate file (side information: ratio, mutual, scale and orientation changes) and the
+    file without side information."""
+    from matchers.pruner import WEIGHTS_DIR
     data, n_good, n_amb = planted_pair()
     ambiguous = np.arange(n_good, n_good + n_amb)
     nn_ratio = matchers.get("nearest_neighbor")({"ratio_threshold": 0.8, "do_mutual_check": True})(data)
     kept_nn = nn_ratio["matches0"][0].numpy()
     assert (kept_nn[:n_good] == np.arange(n_good)).mean() > 0.9, "NN-ratio keeps the distinctive inliers"
     assert (kept_nn[ambiguous] == ambiguous).sum() == 0, "and none of the look-alike ones"
-    wide = matchers.get("lecot")({**WIDE_PROTOCOL})(data)["matches0"][0].numpy()
+    conf = {**WIDE_PROTOCOL, "weights": weights if weights == "bundled" else str(WEIGHTS_DIR / weights)}
+    wide = matchers.get("lecot")(conf)(data)["matches0"][0].numpy()
     kept_amb = (wide[ambiguous] == ambiguous).sum()
     assert kept_amb >= n_amb // 2, f"the wide-candidate pruner kept only {kept_amb} of {n_amb} look-alike inliers"
     true = np.r_[np.arange(n_good + n_amb), np.full(150, -2)]
