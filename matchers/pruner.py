@@ -269,8 +269,11 @@ class PrunerMatcher(BaseModel):
         return kept
 
     def quantities(self, data: dict, cands: Candidates) -> dict[str, torch.Tensor]:
-        """The side quantities (B, N0) of every candidate; the scale and orientation ones where the cues need
-        them (from the features' ``scales``/``oris``)."""
+        """The side quantities (B, N0) of every candidate that the network's cues need: none for a network
+        without side channels, the scale and orientation ones only where the cues need them (from the features'
+        ``scales``/``oris``)."""
+        if not self.side:
+            return {}
         if not needs_geometry(self.side):
             return candidate_quantities(cands.ratio0, cands.mutual)
         nn = cands.matches0
