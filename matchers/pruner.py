@@ -46,11 +46,15 @@ PRUNER_CONF = {
     "small_input": "nn",
     "ransac": None,
     "ransac_threshold": RANSAC_THRESHOLD,
+    "min_matches": 0,
     "amp": False,
     "side": None,
 }
 """``side``: the side cues fed to the network (``matchers.side``), e.g. ``[ratio, mutual]``; null takes those the
-weights file records (``meta.side``), none for a file that records none."""
+weights file records (``meta.side``), none for a file that records none. ``min_matches``: a pair that keeps fewer
+matches (after the post-step) keeps none, as COLMAP's two-view verification drops a pair under its
+``min_num_inliers`` (15): with wide candidates a pruner keeps a few wrong matches on pairs that do not overlap,
+and localization pools every pair's matches."""
 
 BUNDLED = {
     "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth", "wide": "lecot_wide.pth"},
@@ -189,6 +193,8 @@ class PrunerMatcher(BaseModel):
         if conf["ransac"] not in (None,) + POST_STEPS:
             raise ConfigError(f"{self.weights_name}.ransac must be null, 'opencv', 'pycolmap', 'prosac' or 'magsac', "
                               f"got {conf['ransac']!r}")
+        if isinstance(conf["min_matches"], bool) or not isinstance(conf["min_matches"], int) or conf["min_matches"] < 0:
+            raise ConfigError(f"{self.weights_name}.min_matches must be a whole number >= 0, got {conf['min_matches']!r}")
         path = resolve_weights(self.weights_name, conf)
         if path is not None and not path.exists():
             raise MissingWeightsError(
@@ -241,7 +247,7 @@ class PrunerMatcher(BaseModel):
     @torch.no_grad()
     def prune(self, xs: torch.Tensor, quantities: dict[str, torch.Tensor] | None = None) -> Pruned:
         """The decision on correspondences ``xs`` (B, 1, N, 4) in calibrated coordinates: network, :meth:`decide`,
-        optional RANSAC post-step. ``quantities`` are the candidates' (B, N) ``ratio``, ``mutual``, ``log_scale``,
+        optional RANSAC post-step, then ``min_matches``. ``quantities`` are the candidates' (B, N) ``ratio``, ``mutual``, ``log_scale``,
         ``ori_diff`` (:func:`matchers.side.candidate_quantities`), of which the network's side cues need some.
 
         N must be at least ``self.net.min_points``.
@@ -253,7 +259,12 @@ class PrunerMatcher(BaseModel):
         inliers, confidence = self.decide(out)
         if self.conf["ransac"]:
             inliers = torch.stack([self._ransac(xs[g, 0], inlier, confidence[g]) for g, inlier in enumerate(inliers)])
+        inliers = self.enough(inliers)
         return Pruned(inliers, confidence.float(), self.score(out).float(), out)
+
+    def enough(self, keep: torch.Tensor) -> torch.Tensor:
+        """``keep`` (B, N) with the rows that keep fewer than ``min_matches`` emptied."""
+        return keep & (keep.sum(1, keepdim=True) >= self.conf["min_matches"])
 
     def _ransac(self, xs: torch.Tensor, inlier: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
         """The inliers of an essential-matrix estimator among ``inlier`` (fewer than 5 are kept as they are);
@@ -295,7 +306,7 @@ class PrunerMatcher(BaseModel):
         x1, _ = normalized_coordinates(data, "1")
         result["normalization"] = norm
         counts = keep.sum(1)
-        small = (counts < self.net.min_points)[:, None] & keep
+        small = self.enough((counts < self.net.min_points)[:, None] & keep)
         if self.conf["small_input"] == "nn":
             matches0[small] = cands.matches0[small]
             scores0[small] = 0.5

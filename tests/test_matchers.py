@@ -165,6 +165,36 @@ def test_ransac_post_step_removes_planted_outliers(name, method):
     assert kept[inlier].mean() >= 0.9, f"only {int(kept[inlier].sum())} of {int(inlier.sum())} inliers kept"
 
 
+@pytest.mark.parametrize("name", PRUNERS)
+def test_min_matches_empties_a_pair_that_keeps_too_few(name):
+    """A pair keeping 12 matches keeps them under ``min_matches: 12`` and none under 13."""
+    data, inlier = planted_pair()
+
+    def kept(min_matches):
+        model = matchers.get(name)({"weights": "random", **PAPER_PROTOCOL, "min_matches": min_matches}).eval()
+        model.decide = lambda out: (torch.arange(out["residuals"].shape[-1]).expand_as(out["residuals"]) < 12,
+                                    torch.full_like(out["residuals"], 0.5))
+        return int((model(data)["matches0"][0] >= 0).sum())
+    assert kept(12) == 12
+    assert kept(13) == 0
+
+
+def test_min_matches_applies_to_a_set_too_small_for_the_network():
+    """LeCoT takes 32 candidates or more; 21 are returned unpruned (``small_input: nn``) unless ``min_matches``
+    asks for more."""
+    data, _ = planted_pair(n_in=20, n_out=1)
+    conf = {"weights": "random", **PAPER_PROTOCOL, "small_input": "nn"}
+    for min_matches, expected in ((21, 21), (22, 0)):
+        model = matchers.get("lecot")({**conf, "min_matches": min_matches}).eval()
+        assert int((model(data)["matches0"][0] >= 0).sum()) == expected
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True, "15"])
+def test_min_matches_must_be_a_whole_number(value):
+    with pytest.raises(ConfigError, match="min_matches"):
+        matchers.get("lecot")({"weights": "random", "min_matches": value})
+
+
 HLOC_STANDIN = '''
 import inspect, sys
 from abc import ABCMeta, abstractmethod
