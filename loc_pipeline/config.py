@@ -52,6 +52,8 @@ MATCHER_CONFS: dict[str, dict[str, Any]] = {
     # (ratio, mutual flag, scale and orientation changes, recorded in its weights file lecot_wide.pth)
     "lecot-wide": {"name": "lecot", "weights": "bundled", **WIDE_PROTOCOL, "small_input": "nn",
                    "decision": "residual_or_logit"},
+    # OANet on the same wide candidates with the same side information (oanet_wide.pth records its cues)
+    "oanet-wide": {"name": "oanet", "weights": "bundled", **WIDE_PROTOCOL, "small_input": "nn"},
     # AdaLAM's handcrafted filter of every 1-NN match by local affine models, on the features' scales and
     # orientations, kornia's defaults (matchers.adalam): the no-weights alternative to a learned pruner
     "AdaLAM": {"name": "adalam"},

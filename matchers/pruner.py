@@ -58,13 +58,13 @@ and localization pools every pair's matches."""
 
 BUNDLED = {
     "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth", "wide": "lecot_wide.pth"},
-    "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth", "wide": "oanet_1nn.pth"},
+    "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth", "wide": "oanet_wide.pth"},
     "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth", "wide": "cne_1nn.pth"},
 }
 """The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given a
 pre-filtered set (the localization default), ``nn`` where it sees every 1-NN match (the papers), ``wide`` every
-1-NN match up to ratio 0.95 (``lecot_wide.pth`` records its side cues; OANet and CNe have no such file and use
-their 1-NN weights). A network whose
+1-NN match up to ratio 0.95 (``lecot_wide.pth`` and ``oanet_wide.pth`` record their side cues; CNe has no such
+file and uses its 1-NN weights). A network whose
 weights won on both (model cards in ``matchers/weights/``) has one file for both."""
 
 

@@ -80,6 +80,16 @@ def test_a_checkpoint_records_its_cues_and_the_matcher_reads_them(tmp_path):
     assert bundled.side == () and bundled.net.side_channels == 0
 
 
+def test_an_exported_checkpoint_keeps_its_cues_for_the_matcher(tmp_path):
+    from matchers.training.export import export
+    torch.manual_seed(0)
+    net = OANetNet(side_channels=num_channels(ALL))
+    torch.save({"state_dict": net.state_dict(), "side": ALL, "iteration": 3}, tmp_path / "checkpoint.pth")
+    assert export(tmp_path / "checkpoint.pth", tmp_path / "small.pth")["side"] == list(ALL)
+    m = matchers.get("oanet")({"weights": str(tmp_path / "small.pth")})
+    assert m.side == tuple(ALL) and m.net.side_channels == 5
+
+
 def test_oanet_reads_an_official_side_information_checkpoint_as_ratio_and_mutual(tmp_path):
     torch.manual_seed(0)
     net = OANetNet(side_channels=2)
@@ -156,10 +166,10 @@ def planted_pair(seed=0):
     return data, n_good, n_amb
 
 
-@pytest.mark.parametrize("weights", ["bundled", "lecot.pth"])
-def test_a_wide_candidate_pruner_keeps_planted_inliers_beyond_ratio_08(weights):
-    """The bundled wide-candidate file (side information: ratio, mutual, scale and orientation changes) and the
-    file without side information."""
+@pytest.mark.parametrize("name, weights", [("lecot", "bundled"), ("lecot", "lecot.pth"), ("oanet", "bundled")])
+def test_a_wide_candidate_pruner_keeps_planted_inliers_beyond_ratio_08(name, weights):
+    """The bundled wide-candidate files (side information: ratio, mutual, scale and orientation changes) and
+    LeCoT's file without side information."""
     from matchers.pruner import WEIGHTS_DIR
     data, n_good, n_amb = planted_pair()
     ambiguous = np.arange(n_good, n_good + n_amb)
@@ -168,7 +178,7 @@ def test_a_wide_candidate_pruner_keeps_planted_inliers_beyond_ratio_08(weights):
     assert (kept_nn[:n_good] == np.arange(n_good)).mean() > 0.9, "NN-ratio keeps the distinctive inliers"
     assert (kept_nn[ambiguous] == ambiguous).sum() == 0, "and none of the look-alike ones"
     conf = {**WIDE_PROTOCOL, "weights": weights if weights == "bundled" else str(WEIGHTS_DIR / weights)}
-    wide = matchers.get("lecot")(conf)(data)["matches0"][0].numpy()
+    wide = matchers.get(name)(conf)(data)["matches0"][0].numpy()
     kept_amb = (wide[ambiguous] == ambiguous).sum()
     assert kept_amb >= n_amb // 2, f"the wide-candidate pruner kept only {kept_amb} of {n_amb} look-alike inliers"
     true = np.r_[np.arange(n_good + n_amb), np.full(150, -2)]

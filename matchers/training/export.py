@@ -15,13 +15,16 @@ import torch
 
 
 def export(ckpt_path: str | Path, out: str | Path, meta: dict | None = None, fp32: bool = False) -> dict:
-    """Write the fp16 (or fp32) state_dict of a checkpoint (integer buffers kept as they are); returns the meta."""
+    """Write the fp16 (or fp32) state_dict of a checkpoint (integer buffers kept as they are); returns the meta.
+    The checkpoint's side cues go into ``meta.side``, where a matcher with ``side: null`` reads them."""
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     state = ck["state_dict"]
     dtype = torch.float32 if fp32 else torch.float16
     half = {k: (v.to(dtype) if v.is_floating_point() else v).clone() for k, v in state.items()}
     info = {"iteration": int(ck.get("iteration", ck.get("epoch", 0))), "best_acc": float(ck.get("best_acc", -1)),
             "dtype": str(dtype).removeprefix("torch."), "train_args": ck.get("args", {})}
+    if ck.get("side"):
+        info["side"] = list(ck["side"])
     info.update(meta or {})
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
