@@ -20,7 +20,7 @@ import yaml
 import matchers
 from matchers.base import ConfigError, merge_strict
 from matchers.protocol import RATIO_THRESHOLD
-from matchers.pruner import PAPER_PROTOCOL, WIDE_PROTOCOL
+from matchers.pruner import PAPER_PROTOCOL, WIDE_POST_STEP, WIDE_PROTOCOL
 
 from . import extract, localization, retrieval, triangulate
 from .runtime import executor
@@ -49,10 +49,13 @@ MATCHER_CONFS: dict[str, dict[str, Any]] = {
     "oanet-paper": {"name": "oanet", **_PAPER_CANDIDATES},
     "cne-paper": {"name": "cne", **_PAPER_CANDIDATES},
     # LeCoT on the wide candidates (every 1-NN match up to ratio 0.95, no mutual check) with side information
-    # (ratio, mutual flag, scale and orientation changes, recorded in its weights file lecot_wide.pth)
-    "lecot-wide": {"name": "lecot", "weights": "bundled", **WIDE_PROTOCOL, "small_input": "nn",
+    # (ratio, mutual flag, scale and orientation changes, recorded in its weights file lecot_wide.pth); a PROSAC
+    # post-step and at least 15 matches a pair, so that pairs that do not overlap give no matches
+    # (docs/results.md, "..., wide candidates")
+    "lecot-wide": {"name": "lecot", "weights": "bundled", **WIDE_PROTOCOL, **WIDE_POST_STEP, "small_input": "nn",
                    "decision": "residual_or_logit"},
-    # OANet on the same wide candidates with the same side information (oanet_wide.pth records its cues)
+    # OANet on the same wide candidates with the same side information (oanet_wide.pth records its cues), as
+    # measured: without lecot-wide's post-step
     "oanet-wide": {"name": "oanet", "weights": "bundled", **WIDE_PROTOCOL, "small_input": "nn"},
     # AdaLAM's handcrafted filter of every 1-NN match by local affine models, on the features' scales and
     # orientations, kornia's defaults (matchers.adalam): the no-weights alternative to a learned pruner

@@ -59,12 +59,12 @@ and localization pools every pair's matches."""
 BUNDLED = {
     "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth", "wide": "lecot_wide.pth"},
     "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth", "wide": "oanet_wide.pth"},
-    "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth", "wide": "cne_1nn.pth"},
+    "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth", "wide": "cne_wide.pth"},
 }
 """The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given a
 pre-filtered set (the localization default), ``nn`` where it sees every 1-NN match (the papers), ``wide`` every
-1-NN match up to ratio 0.95 (``lecot_wide.pth`` and ``oanet_wide.pth`` record their side cues; CNe has no such
-file and uses its 1-NN weights). A network whose
+1-NN match up to ratio 0.95 (``lecot_wide.pth``, ``oanet_wide.pth`` and ``cne_wide.pth``, trained with the side
+cues they record). A network whose
 weights won on both (model cards in ``matchers/weights/``) has one file for both."""
 
 
@@ -136,6 +136,11 @@ PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_inpu
 
 WIDE_PROTOCOL = {"ratio_threshold": WIDE_RATIO_THRESHOLD, "do_mutual_check": False}
 """The wide candidates: every 1-NN match up to the loose ratio, for a network that sees side information."""
+
+WIDE_POST_STEP = {"ransac": "prosac", "min_matches": 15}
+"""What the wide-candidate presets add after the network: PROSAC in the order of the decision's confidence, and no
+matches for a pair that keeps fewer than 15 (COLMAP's two-view floor), where the pairs of a query do not all
+overlap."""
 
 
 class SideMismatchError(UserError, ValueError):

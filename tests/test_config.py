@@ -133,7 +133,7 @@ MATCHER = {
     "sift_cne.yaml": ("cne", {"name": "cne", **PRUNER, "inlier_threshold": None}),
     "sift_lecot_wide.yaml": ("lecot-wide", {"name": "lecot", **PRUNER, "ratio_threshold": 0.95,
                                             "do_mutual_check": False, "decision": "residual_or_logit",
-                                            "inlier_threshold": 1e-4}),
+                                            "inlier_threshold": 1e-4, "ransac": "prosac", "min_matches": 15}),
 }
 """Each Aachen config's matcher section as it was written before, and the preset it equals."""
 

@@ -166,7 +166,8 @@ def planted_pair(seed=0):
     return data, n_good, n_amb
 
 
-@pytest.mark.parametrize("name, weights", [("lecot", "bundled"), ("lecot", "lecot.pth"), ("oanet", "bundled")])
+@pytest.mark.parametrize("name, weights", [("lecot", "bundled"), ("lecot", "lecot.pth"), ("oanet", "bundled"),
+                                           ("cne", "bundled")])
 def test_a_wide_candidate_pruner_keeps_planted_inliers_beyond_ratio_08(name, weights):
     """The bundled wide-candidate files (side information: ratio, mutual, scale and orientation changes) and
     LeCoT's file without side information."""

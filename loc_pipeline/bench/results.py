@@ -96,6 +96,17 @@ HARD20_DUMP = Step("dump", ("loc_pipeline.dump", *STRECHA, "--exclude", "castle-
 KITTI2_DUMP_V3 = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0.5", "--night-seed", "2",
                                "--max-pairs", "200", "--workdir", "$RUNS/dumps/work",
                                "--out", "$RUNS/dumps/kitti2_val_v3.h5"), creates="$RUNS/dumps/kitti2_val_v3.h5")
+WIDE_LOCALIZATION = (
+    ("NN-ratio", ()),
+    ("lecot-wide without its post-step", ("--matcher", "lecot-wide", "--set", "matcher.ransac=null",
+                                         "--set", "matcher.min_matches=0")),
+    ("lecot-wide (PROSAC post-step, at least 15 matches a pair)", ("--matcher", "lecot-wide")),
+    ("oanet-wide", ("--matcher", "oanet-wide")),
+    ("AdaLAM", ("--matcher", "AdaLAM")),
+)
+"""The localization rows of the wide candidates: NN-ratio; LeCoT with side information on every 1-NN match up to
+ratio 0.95 without and with its preset's post-step (PROSAC, COLMAP's 15-match floor per pair); OANet with side
+information on the same candidates; AdaLAM."""
 EVAL = ("matchers.training.evaluate",)
 SEEDED = ("--threads", "1", "--seed", "0")
 
@@ -139,6 +150,16 @@ def sections() -> list[Section]:
             localize(m, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *matcher_args(m))
             for m in ("NN-ratio", *PRUNERS)), tables.render_matcher_rows, 40,
             needs=("../shared/data/train/kitti-2",)),
+        Section("strecha-night-wide", "Strecha with night-like queries, wide candidates", tuple(
+            localize(key, "strecha-night-wide", *STRECHA, "--night-queries", "100", *args)
+            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 60, needs=("../shared/data/strecha",)),
+        Section("kitti2-night-wide", "KITTI-2 with night-like queries, wide candidates", tuple(
+            localize(key, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *args)
+            for key, args in WIDE_LOCALIZATION[:3]), tables.render_matcher_rows, 40,
+            needs=("../shared/data/train/kitti-2",)),
+        Section("embedded-wide", "The embedded scene, wide candidates", tuple(
+            localize(key, "synthetic-4096", *args) for key, args in WIDE_LOCALIZATION),
+            tables.render_matcher_rows, 90),
         Section("castle-pose", "Relative pose on castle-P19, every pruner and candidates", (
             CASTLE_DUMP,
             evaluate("ratio-mutual", "castle.h5", ("lecot:residual_or_logit", "oanet", "cne", "lecot"),
