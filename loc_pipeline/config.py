@@ -54,9 +54,9 @@ MATCHER_CONFS: dict[str, dict[str, Any]] = {
     # (docs/results.md, "..., wide candidates")
     "lecot-wide": {"name": "lecot", "weights": "bundled", **WIDE_PROTOCOL, **WIDE_POST_STEP, "small_input": "nn",
                    "decision": "residual_or_logit"},
-    # OANet on the same wide candidates with the same side information (oanet_wide.pth records its cues), as
-    # measured: without lecot-wide's post-step
-    "oanet-wide": {"name": "oanet", "weights": "bundled", **WIDE_PROTOCOL, "small_input": "nn"},
+    # OANet on the same wide candidates with the same side information (oanet_wide.pth records its cues) and the
+    # same post-step
+    "oanet-wide": {"name": "oanet", "weights": "bundled", **WIDE_PROTOCOL, **WIDE_POST_STEP, "small_input": "nn"},
     # AdaLAM's handcrafted filter of every 1-NN match by local affine models, on the features' scales and
     # orientations, kornia's defaults (matchers.adalam): the no-weights alternative to a learned pruner
     "AdaLAM": {"name": "adalam"},

@@ -101,12 +101,14 @@ WIDE_LOCALIZATION = (
     ("lecot-wide without its post-step", ("--matcher", "lecot-wide", "--set", "matcher.ransac=null",
                                          "--set", "matcher.min_matches=0")),
     ("lecot-wide (PROSAC post-step, at least 15 matches a pair)", ("--matcher", "lecot-wide")),
-    ("oanet-wide", ("--matcher", "oanet-wide")),
+    ("oanet-wide without its post-step", ("--matcher", "oanet-wide", "--set", "matcher.ransac=null",
+                                          "--set", "matcher.min_matches=0")),
+    ("oanet-wide (the same post-step)", ("--matcher", "oanet-wide")),
     ("AdaLAM", ("--matcher", "AdaLAM")),
 )
 """The localization rows of the wide candidates: NN-ratio; LeCoT with side information on every 1-NN match up to
 ratio 0.95 without and with its preset's post-step (PROSAC, COLMAP's 15-match floor per pair); OANet with side
-information on the same candidates; AdaLAM."""
+information on the same candidates, the same two ways; AdaLAM."""
 EVAL = ("matchers.training.evaluate",)
 SEEDED = ("--threads", "1", "--seed", "0")
 
