@@ -198,8 +198,9 @@ class PrunerMatcher(BaseModel):
         if conf["ransac"] not in (None,) + POST_STEPS:
             raise ConfigError(f"{self.weights_name}.ransac must be null, 'opencv', 'pycolmap', 'prosac' or 'magsac', "
                               f"got {conf['ransac']!r}")
-        if isinstance(conf["min_matches"], bool) or not isinstance(conf["min_matches"], int) or conf["min_matches"] < 0:
-            raise ConfigError(f"{self.weights_name}.min_matches must be a whole number >= 0, got {conf['min_matches']!r}")
+        floor = conf["min_matches"]
+        if isinstance(floor, bool) or not isinstance(floor, int) or floor < 0:
+            raise ConfigError(f"{self.weights_name}.min_matches must be a whole number >= 0, got {floor!r}")
         path = resolve_weights(self.weights_name, conf)
         if path is not None and not path.exists():
             raise MissingWeightsError(
@@ -252,8 +253,9 @@ class PrunerMatcher(BaseModel):
     @torch.no_grad()
     def prune(self, xs: torch.Tensor, quantities: dict[str, torch.Tensor] | None = None) -> Pruned:
         """The decision on correspondences ``xs`` (B, 1, N, 4) in calibrated coordinates: network, :meth:`decide`,
-        optional RANSAC post-step, then ``min_matches``. ``quantities`` are the candidates' (B, N) ``ratio``, ``mutual``, ``log_scale``,
-        ``ori_diff`` (:func:`matchers.side.candidate_quantities`), of which the network's side cues need some.
+        optional RANSAC post-step, then ``min_matches``. ``quantities`` are the candidates' (B, N) ``ratio``,
+        ``mutual``, ``log_scale``, ``ori_diff`` (:func:`matchers.side.candidate_quantities`), of which the network's
+        side cues need some.
 
         N must be at least ``self.net.min_points``.
         """
