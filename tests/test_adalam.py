@@ -177,3 +177,7 @@ def test_the_dump_evaluation_rebuilds_the_matchers_inputs(fountain, tmp_path, ca
     printed = capsys.readouterr().out
     assert "| AdaLAM + RANSAC |" in printed and "| NN-ratio(0.8, mutual) + RANSAC |" in printed
     assert f"AdaLAM keeps {mask.sum():.1f}" in printed
+    assert adalam_eval.main(["--data", str(tmp_path / "d.h5"), "--estimator", "prosac"]) == 0
+    printed = capsys.readouterr().out
+    assert "| AdaLAM + PROSAC |" in printed and "| NN-ratio(0.8, mutual) + PROSAC |" in printed
+    assert "Pose by PROSAC" in printed and "+ RANSAC" not in printed

@@ -6,6 +6,8 @@ calibrated coordinates and side cues, no descriptors, so :func:`adalam_mask` reb
 coordinates ``x·f + c − 0.5`` (the dump's ``xs = (keypoint + 0.5 − c) / f``), image sizes ``2·c``, Lowe's ratio
 squared (``ratios``²), the mutual flags, and scales and orientations relative to image 0 (1 and 0 there,
 ``exp(logscales)`` and ``doris`` in image 1), which is all AdaLAM's checks read of them. It needs a format-3 dump.
+``--estimator prosac`` fits the poses with PROSAC, AdaLAM's matches in the order of their confidence and
+NN-ratio's in the order of their ratio, as ``evaluate --estimator prosac`` orders them.
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ from matchers.protocol import RATIO_THRESHOLD
 
 from . import metrics
 from .data import read_pairs
-from .evaluate import NN_RATIO_MUTUAL, evaluate_baseline, markdown_table
+from .evaluate import ESTIMATOR_LABELS, NN_RATIO_MUTUAL, baseline_label, evaluate_baseline, markdown_table
 
 GEOMETRY_GROUPS = {"scale_rate_threshold": "logscales", "orientation_difference_threshold": "doris"}
 """The dump group each of AdaLAM's checks reads."""
@@ -39,11 +41,16 @@ def pixel_points(xs: np.ndarray, f: np.ndarray, cx: np.ndarray, cy: np.ndarray) 
 
 def adalam_mask(pair: dict, conf: dict) -> np.ndarray:
     """Which of a dump pair's 1-NN matches AdaLAM keeps, (N,) bool, with the matcher conf ``conf``."""
+    return adalam_confidence(pair, conf) > 0
+
+
+def adalam_confidence(pair: dict, conf: dict) -> np.ndarray:
+    """AdaLAM's confidence in (0, 1] of each of a dump pair's 1-NN matches it keeps, 0 where it drops one, (N,)."""
     xs = pair["xs"].reshape(-1, 4).astype(np.float64)
     n = len(xs)
-    keep = np.zeros(n, bool)
+    confidence = np.zeros(n, np.float64)
     if n < 2:
-        return keep
+        return confidence
     for key, group in GEOMETRY_GROUPS.items():
         if conf[key] is not None and group not in pair:
             raise ConfigError(f"this dump has no '{group}', which AdaLAM's {key} reads: re-dump it with "
@@ -57,22 +64,26 @@ def adalam_mask(pair: dict, conf: dict) -> np.ndarray:
     scales = ((torch.ones(n), torch.exp(torch.from_numpy(pair["logscales"].reshape(n))))
               if conf["scale_rate_threshold"] is not None else (None, None))
     ratio = torch.from_numpy(pair["ratios"].reshape(n).astype(np.float32))
-    idx, _ = filter_matches(kornia_config(conf, torch.device("cpu")), torch.from_numpy(k0), torch.from_numpy(k1),
-                            torch.arange(n), ratio.square(), torch.from_numpy(pair["mutuals"].reshape(n) > 0.5),
-                            size0, size1, *oris, *scales, conf["no_seed_fallback"])
-    keep[idx[:, 0].numpy()] = True
-    return keep
+    idx, conf_kept = filter_matches(kornia_config(conf, torch.device("cpu")), torch.from_numpy(k0),
+                                    torch.from_numpy(k1), torch.arange(n), ratio.square(),
+                                    torch.from_numpy(pair["mutuals"].reshape(n) > 0.5), size0, size1, *oris, *scales,
+                                    conf["no_seed_fallback"])
+    confidence[idx[:, 0].numpy()] = conf_kept.double().clamp_min(np.finfo(np.float64).tiny).numpy()
+    return confidence
 
 
-def evaluate_adalam(pairs: list[dict], conf: dict) -> list[dict]:
-    """AdaLAM + RANSAC rows (prec, rec, err_q/err_t with RANSAC), as ``evaluate.evaluate_baseline`` makes them, and
-    the number of matches AdaLAM ``kept``."""
+def evaluate_adalam(pairs: list[dict], conf: dict, estimator: str = "ransac") -> list[dict]:
+    """AdaLAM + ``estimator`` rows (prec, rec, err_q/err_t under the keys ``*_ransac``), as
+    ``evaluate.evaluate_baseline`` makes them, and the number of matches AdaLAM ``kept``; ``prosac`` samples the
+    kept matches in the order of AdaLAM's confidence."""
     rows = []
     for p in pairs:
         xs, ys = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
-        mask = adalam_mask(p, conf)
+        confidence = adalam_confidence(p, conf)
+        mask = confidence > 0
         prec, rec = metrics.precision_recall(mask, ys)
-        eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask)
+        eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask,
+                                        method=estimator, confidence=confidence)
         rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et, "kept": int(mask.sum())})
     return rows
 
@@ -93,6 +104,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, required=True, help="an OANet-format dump (format 3)")
     p.add_argument("--max-pairs", type=int, default=None)
     p.add_argument("--seed", type=int, default=0, help="cv2 RNG seed for RANSAC, set before each method")
+    p.add_argument("--estimator", choices=tuple(ESTIMATOR_LABELS), default="ransac",
+                   help="the pose estimator of both rows (matchers.estimators); prosac orders AdaLAM's matches by "
+                        "its confidence and NN-ratio's by the ratio")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="an AdaLAM conf key (matchers.adalam), e.g. --set min_inliers=8 (repeatable)")
     a = p.parse_args(argv)
@@ -103,16 +117,17 @@ def main(argv=None) -> int:
     pairs = read_pairs(a.data)
     pairs = pairs[:a.max_pairs] if a.max_pairs else pairs
     results, rows = [], {}
-    for name, run in (("AdaLAM + RANSAC", lambda: evaluate_adalam(pairs, conf)),
-                      (f"{NN_RATIO_MUTUAL} + RANSAC",
-                       lambda: evaluate_baseline(pairs, ratio=RATIO_THRESHOLD, mutual=True))):
+    adalam = baseline_label("AdaLAM", a.estimator)
+    for name, run in ((adalam, lambda: evaluate_adalam(pairs, conf, a.estimator)),
+                      (baseline_label(NN_RATIO_MUTUAL, a.estimator),
+                       lambda: evaluate_baseline(pairs, ratio=RATIO_THRESHOLD, mutual=True, estimator=a.estimator))):
         cv2.setRNGSeed(a.seed)
         t0 = time.time()
         rows[name] = run()
         results.append((name, metrics.summarize(rows[name])))
         print(f"{name}: {time.time() - t0:.1f} s", file=sys.stderr)
-    print(markdown_table(results, len(pairs)))
-    print(kept_line(pairs, rows["AdaLAM + RANSAC"]))
+    print(markdown_table(results, len(pairs), a.estimator))
+    print(kept_line(pairs, rows[adalam]))
     return 0
 
 
