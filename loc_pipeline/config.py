@@ -30,6 +30,7 @@ logger = logging.getLogger("loc_pipeline")
 _PRUNER_CANDIDATES = {"weights": "bundled", "ratio_threshold": RATIO_THRESHOLD, "do_mutual_check": True,
                       "small_input": "nn"}
 _PAPER_CANDIDATES = {"weights": "bundled", **PAPER_PROTOCOL}
+_WIDE_CANDIDATES = {"weights": "bundled", **WIDE_PROTOCOL, **WIDE_POST_STEP, "small_input": "nn"}
 
 MATCHER_CONFS: dict[str, dict[str, Any]] = {
     # hloc's NN-ratio: the 1-NN that pass Lowe's ratio test both ways and the mutual check (the default)
@@ -38,25 +39,24 @@ MATCHER_CONFS: dict[str, dict[str, Any]] = {
     # hloc's NN-mutual: mutual nearest neighbours, no ratio test
     "NN-mutual": {"name": "nearest_neighbor", "ratio_threshold": None, "distance_threshold": None,
                   "do_mutual_check": True},
-    # the pruners on the NN-ratio matches, a set too small for the network kept unpruned (measured best for
-    # localization, docs/results.md); LeCoT keeps a candidate by its residual to E or by its first-block logit
-    "lecot": {"name": "lecot", **_PRUNER_CANDIDATES, "decision": "residual_or_logit"},
-    "oanet": {"name": "oanet", **_PRUNER_CANDIDATES},
-    "cne": {"name": "cne", **_PRUNER_CANDIDATES},
+    # the pruners' defaults: every 1-NN match up to ratio 0.95, no mutual check (the wide candidates), with side
+    # information (ratio, mutual flag, scale and orientation changes, recorded in the bundled *_wide.pth files);
+    # then PROSAC in the order of the network's confidence; a set too small for the network is kept unpruned.
+    # Measured best on the real localization and pose sets (docs/results.md, "..., wide candidates", "The
+    # headroom above NN-ratio")
+    "lecot": {"name": "lecot", **_WIDE_CANDIDATES, "decision": "residual_or_logit"},
+    "oanet": {"name": "oanet", **_WIDE_CANDIDATES},
+    "cne": {"name": "cne", **_WIDE_CANDIDATES},
+    # the pruners on the NN-ratio matches (the defaults until 2026-12-19: what NN-ratio keeps, pruned; no
+    # post-step); LeCoT keeps a candidate by its residual to E or by its first-block logit
+    "lecot-ratio": {"name": "lecot", **_PRUNER_CANDIDATES, "decision": "residual_or_logit"},
+    "oanet-ratio": {"name": "oanet", **_PRUNER_CANDIDATES},
+    "cne-ratio": {"name": "cne", **_PRUNER_CANDIDATES},
     # the papers' protocol: every 1-NN match, no matches for a set too small for the network; LeCoT's paper
     # keeps a candidate by its residual to E alone
     "lecot-paper": {"name": "lecot", **_PAPER_CANDIDATES, "decision": "residual"},
     "oanet-paper": {"name": "oanet", **_PAPER_CANDIDATES},
     "cne-paper": {"name": "cne", **_PAPER_CANDIDATES},
-    # LeCoT on the wide candidates (every 1-NN match up to ratio 0.95, no mutual check) with side information
-    # (ratio, mutual flag, scale and orientation changes, recorded in its weights file lecot_wide.pth); a PROSAC
-    # post-step and at least 15 matches a pair, so that pairs that do not overlap give no matches
-    # (docs/results.md, "..., wide candidates")
-    "lecot-wide": {"name": "lecot", "weights": "bundled", **WIDE_PROTOCOL, **WIDE_POST_STEP, "small_input": "nn",
-                   "decision": "residual_or_logit"},
-    # OANet on the same wide candidates with the same side information (oanet_wide.pth records its cues) and the
-    # same post-step
-    "oanet-wide": {"name": "oanet", "weights": "bundled", **WIDE_PROTOCOL, **WIDE_POST_STEP, "small_input": "nn"},
     # AdaLAM's handcrafted filter of every 1-NN match by local affine models, on the features' scales and
     # orientations, kornia's defaults (matchers.adalam): the no-weights alternative to a learned pruner
     "AdaLAM": {"name": "adalam"},
@@ -64,13 +64,16 @@ MATCHER_CONFS: dict[str, dict[str, Any]] = {
 """Named matcher sections: ``--matcher NAME`` (or ``matcher_conf(NAME)``) starts the matcher section from one;
 the matcher's ``default_conf`` fills in the keys a preset leaves out, and ``--set matcher.KEY=VALUE`` overrides any."""
 
-MATCHER_ALIASES = {"nearest_neighbor": "NN-ratio", "adalam": "AdaLAM"}
-"""Registry names that select a preset of another name: ``--matcher nearest_neighbor`` is the default NN-ratio."""
+MATCHER_ALIASES = {"nearest_neighbor": "NN-ratio", "adalam": "AdaLAM", "lecot-wide": "lecot", "oanet-wide": "oanet",
+                   "cne-wide": "cne"}
+"""Names that select a preset of another name: ``--matcher nearest_neighbor`` is the default NN-ratio; the
+``*-wide`` presets of 2026-12-17/18 became the pruners' defaults (without their 15-match floor)."""
 
 MATCHER_HELP = ("matcher preset, which replaces the config's matcher section: " + ", ".join(MATCHER_CONFS)
                 + "; 'nearest_neighbor' is NN-ratio (ratio 0.8 and mutual check, the default config's matcher), "
-                  "'NN-mutual' the mutual check alone, 'AdaLAM' (or 'adalam') kornia's AdaLAM filter "
-                  "(loc_pipeline.config.MATCHER_CONFS)")
+                  "'NN-mutual' the mutual check alone, 'AdaLAM' (or 'adalam') kornia's AdaLAM filter; "
+                  "'lecot', 'oanet', 'cne' prune the wide candidates ('lecot-wide' etc. are the same), "
+                  "'lecot-ratio' etc. the NN-ratio matches (loc_pipeline.config.MATCHER_CONFS)")
 
 DEFAULTS: dict[str, Any] = {
     "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},

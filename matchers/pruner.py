@@ -53,8 +53,8 @@ PRUNER_CONF = {
 """``side``: the side cues fed to the network (``matchers.side``), e.g. ``[ratio, mutual]``; null takes those the
 weights file records (``meta.side``), none for a file that records none. ``min_matches``: a pair that keeps fewer
 matches (after the post-step) keeps none, as COLMAP's two-view verification drops a pair under its
-``min_num_inliers`` (15): with wide candidates a pruner keeps a few wrong matches on pairs that do not overlap,
-and localization pools every pair's matches."""
+``min_num_inliers`` (15), for pairs that do not overlap, where a pruner of wide candidates without a post-step
+keeps a few wrong matches that localization would pool."""
 
 BUNDLED = {
     "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth", "wide": "lecot_wide.pth"},
@@ -137,10 +137,11 @@ PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_inpu
 WIDE_PROTOCOL = {"ratio_threshold": WIDE_RATIO_THRESHOLD, "do_mutual_check": False}
 """The wide candidates: every 1-NN match up to the loose ratio, for a network that sees side information."""
 
-WIDE_POST_STEP = {"ransac": "prosac", "min_matches": 15}
-"""What the wide-candidate presets add after the network: PROSAC in the order of the decision's confidence, and no
-matches for a pair that keeps fewer than 15 (COLMAP's two-view floor), where the pairs of a query do not all
-overlap."""
+WIDE_POST_STEP = {"ransac": "prosac", "min_matches": 0}
+"""What the wide-candidate presets add after the network: PROSAC in the order of the decision's confidence. No
+``min_matches`` floor: chosen against PROSAC with COLMAP's 15-match floor on the embedded scene, fountain-P11,
+Herz-Jesus-P8 and KITTI-2, where the floor left queries without a pose (``docs/results.md``, "… wide
+candidates")."""
 
 
 class SideMismatchError(UserError, ValueError):

@@ -51,7 +51,7 @@ def test_rerun_resumes_with_identical_results(nn_run, scene, capsys):
 
 def test_lecot_runs_end_to_end_with_the_bundled_weights(scene, tmp_path):
     from matchers.pruner import bundled_weights
-    weights = bundled_weights("lecot")
+    weights = bundled_weights("lecot", "wide")
     assert weights.exists(), f"{weights}: the bundled LeCoT weights belong to the repository"
     code = localize.main(["--dataset", "synthetic", "--data-dir", str(scene), "--outputs", str(tmp_path),
                           "--matcher", "lecot", *FAST])
@@ -70,7 +70,7 @@ def test_lecot_without_weights_is_refused_before_any_stage(scene, tmp_path, caps
     monkeypatch.setattr(matchers.pruner, "WEIGHTS_DIR", tmp_path / "no-weights")
     code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "a"), "--matcher", "lecot",
                         *FAST)
-    assert code == 2 and "--set matcher.weights" in err and str(tmp_path / "no-weights" / "lecot.pth") in err, err
+    assert code == 2 and "--set matcher.weights" in err and str(tmp_path / "no-weights" / "lecot_wide.pth") in err, err
     assert "matcher.weights=random" in err, "the message says how to run untrained on purpose"
     assert not list((tmp_path / "a").glob("feats-*")), "refused before extracting anything"
     code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "b"), "--matcher", "lecot",

@@ -30,10 +30,16 @@ def test_matcher_nearest_neighbor_is_the_default_nn_ratio():
 
 
 @pytest.mark.parametrize("name", ["lecot", "oanet", "cne"])
-def test_pruner_presets_are_their_defaults_and_paper_protocols(name):
+def test_pruner_presets_are_wide_ratio_and_paper_protocols(name):
+    """As hloc's presets differ from its models' default_conf, ``--matcher lecot`` is the wide candidates with the
+    post-step, while ``{name: lecot}`` alone (the registry's default_conf) and ``lecot-ratio`` prune the NN-ratio
+    matches."""
     default = {"name": name, **matchers.get(name).default_conf}
     assert default["ratio_threshold"] == 0.8 and default["do_mutual_check"] and default["small_input"] == "nn"
-    assert config.load(None, [], matcher=name)["matcher"] == default
+    assert config.load(None, [], matcher=f"{name}-ratio")["matcher"] == default
+    wide = {**default, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0}
+    assert config.load(None, [], matcher=name)["matcher"] == wide
+    assert config.load(None, [], matcher=f"{name}-wide")["matcher"] == wide
     paper = config.load(None, [], matcher=f"{name}-paper")["matcher"]
     expected = {**default, **PAPER_PROTOCOL, **({"decision": "residual"} if name == "lecot" else {})}
     assert paper == expected
@@ -121,19 +127,20 @@ BASE = {"dataset": "aachen",
 PRUNER = {"weights": "bundled", "ratio_threshold": 0.8, "do_mutual_check": True, "small_input": "nn", "ransac": None}
 PAPER = {"weights": "bundled", "ratio_threshold": None, "do_mutual_check": False, "small_input": "none",
          "ransac": None}
+WIDE = {**PRUNER, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0}
 MATCHER = {
     "sift_nn-ratio.yaml": ("NN-ratio", {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True}),
     "sift_nn-mutual.yaml": ("NN-mutual", {"name": "nearest_neighbor", "ratio_threshold": None,
                                           "do_mutual_check": True}),
-    "sift_lecot.yaml": ("lecot", {"name": "lecot", **PRUNER, "decision": "residual_or_logit",
-                                  "inlier_threshold": 1e-4}),
+    "sift_lecot.yaml": ("lecot", {"name": "lecot", **WIDE, "decision": "residual_or_logit", "inlier_threshold": 1e-4}),
+    "sift_lecot_wide.yaml": ("lecot-wide", {"name": "lecot", **WIDE, "decision": "residual_or_logit",
+                                            "inlier_threshold": 1e-4}),
+    "sift_lecot_ratio.yaml": ("lecot-ratio", {"name": "lecot", **PRUNER, "decision": "residual_or_logit",
+                                              "inlier_threshold": 1e-4}),
     "sift_lecot_paper.yaml": ("lecot-paper", {"name": "lecot", **PAPER, "decision": "residual",
                                               "inlier_threshold": 1e-4}),
-    "sift_oanet.yaml": ("oanet", {"name": "oanet", **PRUNER, "inlier_threshold": 0.0}),
-    "sift_cne.yaml": ("cne", {"name": "cne", **PRUNER, "inlier_threshold": None}),
-    "sift_lecot_wide.yaml": ("lecot-wide", {"name": "lecot", **PRUNER, "ratio_threshold": 0.95,
-                                            "do_mutual_check": False, "decision": "residual_or_logit",
-                                            "inlier_threshold": 1e-4, "ransac": "prosac", "min_matches": 15}),
+    "sift_oanet.yaml": ("oanet", {"name": "oanet", **WIDE, "inlier_threshold": 0.0}),
+    "sift_cne.yaml": ("cne", {"name": "cne", **WIDE, "inlier_threshold": None}),
 }
 """Each Aachen config's matcher section as it was written before, and the preset it equals."""
 
