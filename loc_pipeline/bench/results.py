@@ -80,8 +80,7 @@ KITTI2_PAIRS = ("--set", "pairs.db.method=poses", "--set", "pairs.db.num_matched
                 "--set", "pairs.loc.num_matched=10")
 VLAD10 = ("--set", "pairs.loc.method=vlad", "--set", "pairs.loc.num_matched=10")
 PRUNERS = ("lecot", "oanet", "cne")
-PAPER_PROTOCOL = ("--set", "matcher.ratio_threshold=null", "--set", "matcher.do_mutual_check=false",
-                  "--set", "matcher.small_input=none", "--set", "matcher.decision=residual")
+RATIO_PRUNERS = ("lecot-ratio", "oanet-ratio", "cne-ratio")
 CASTLE_DUMP = Step("dump", ("loc_pipeline.dump", *STRECHA[:2], "--data-dir", "../shared/data/strecha/castle-P19",
                             "--out", "$RUNS/dumps/castle.h5"), creates="$RUNS/dumps/castle.h5")
 KITTI2_DUMP = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0.5", "--night-seed", "2",
@@ -96,19 +95,24 @@ HARD20_DUMP = Step("dump", ("loc_pipeline.dump", *STRECHA, "--exclude", "castle-
 KITTI2_DUMP_V3 = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction", "0.5", "--night-seed", "2",
                                "--max-pairs", "200", "--workdir", "$RUNS/dumps/work",
                                "--out", "$RUNS/dumps/kitti2_val_v3.h5"), creates="$RUNS/dumps/kitti2_val_v3.h5")
+NO_POST_STEP = ("--set", "matcher.ransac=null")
+FLOOR_15 = ("--set", "matcher.min_matches=15")
 WIDE_LOCALIZATION = (
     ("NN-ratio", ()),
-    ("lecot-wide without its post-step", ("--matcher", "lecot-wide", "--set", "matcher.ransac=null",
-                                         "--set", "matcher.min_matches=0")),
-    ("lecot-wide (PROSAC post-step, at least 15 matches a pair)", ("--matcher", "lecot-wide")),
-    ("oanet-wide without its post-step", ("--matcher", "oanet-wide", "--set", "matcher.ransac=null",
-                                          "--set", "matcher.min_matches=0")),
-    ("oanet-wide (the same post-step)", ("--matcher", "oanet-wide")),
+    ("lecot without its post-step", ("--matcher", "lecot", *NO_POST_STEP)),
+    ("lecot (the default: PROSAC post-step)", ("--matcher", "lecot")),
+    ("lecot, PROSAC and at least 15 matches a pair", ("--matcher", "lecot", *FLOOR_15)),
+    ("oanet without its post-step", ("--matcher", "oanet", *NO_POST_STEP)),
+    ("oanet (the default: PROSAC post-step)", ("--matcher", "oanet")),
+    ("oanet, PROSAC and at least 15 matches a pair", ("--matcher", "oanet", *FLOOR_15)),
+    ("cne without its post-step", ("--matcher", "cne", *NO_POST_STEP)),
+    ("cne (the default: PROSAC post-step)", ("--matcher", "cne")),
+    ("cne, PROSAC and at least 15 matches a pair", ("--matcher", "cne", *FLOOR_15)),
     ("AdaLAM", ("--matcher", "AdaLAM")),
 )
-"""The localization rows of the wide candidates: NN-ratio; LeCoT with side information on every 1-NN match up to
-ratio 0.95 without and with its preset's post-step (PROSAC, COLMAP's 15-match floor per pair); OANet with side
-information on the same candidates, the same two ways; AdaLAM."""
+"""The localization rows of the wide candidates (the pruners' default presets): NN-ratio; LeCoT, OANet and CNe
+with side information on every 1-NN match up to ratio 0.95, without the presets' PROSAC post-step, with it (the
+default), and with it and COLMAP's 15-match floor per pair (``min_matches``); AdaLAM."""
 EVAL = ("matchers.training.evaluate",)
 SEEDED = ("--threads", "1", "--seed", "0")
 
@@ -119,14 +123,18 @@ def evaluate(key: str, data: str, models: tuple[str, ...], *args: str) -> Step:
 
 def headroom_steps(data: str) -> tuple[Step, ...]:
     """The headroom table's rows on one dump: every pruner on both candidate kinds with RANSAC and PROSAC, the
-    baselines and the oracle, NG-RANSAC's released networks and AdaLAM."""
+    baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
     steps = [evaluate(f"{kind} {est}", data, nets, "--candidates", kind, "--oracle", "--estimator", est,
                       *(("--candidate-recall",) if kind == "wide" and est == "ransac" else ()))
              for kind in ("ratio-mutual", "wide") for est in ("ransac", "prosac")]
-    steps.append(evaluate("ngransac", data, ("cne", "cne"), "--weights", "ngransac-rs-r1.00", "ngransac-rs-r0.80",
-                          "--candidates", "nn", "--no-baselines"))
-    steps.append(Step("adalam", ("matchers.training.adalam_eval", "--data", f"$RUNS/dumps/{data}")))
+    ngransac = ("cne", "cne")
+    weights = ("--weights", "ngransac-rs-r1.00", "ngransac-rs-r0.80")
+    for est in ("ransac", "prosac"):
+        steps += [evaluate(f"ngransac {kind} {est}", data, ngransac, *weights, "--candidates", kind, "--no-baselines",
+                           "--estimator", est) for kind in ("nn", "ratio-mutual")]
+        steps.append(Step(f"adalam {est}", ("matchers.training.adalam_eval", "--data", f"$RUNS/dumps/{data}",
+                                            "--estimator", est)))
     return tuple(steps)
 
 
@@ -136,32 +144,32 @@ def sections() -> list[Section]:
     south = "$RUNS/south-queries.txt"
     return [
         Section("embedded-nn-ratio", "The embedded scene, NN-ratio", (nn_4096,), tables.render_condition_table, 4),
-        Section("embedded-matchers", "The embedded scene, every matcher", (nn_4096, *(
-            localize(m, "synthetic-4096", "--matcher", m) for m in (*PRUNERS, "NN-mutual"))),
+        Section("embedded-matchers", "The embedded scene, every matcher on the NN-ratio matches", (nn_4096, *(
+            localize(m, "synthetic-4096", "--matcher", m) for m in (*RATIO_PRUNERS, "NN-mutual"))),
             tables.render_matcher_rows, 25),
         Section("embedded-paper-protocol", "The embedded scene, LeCoT with the papers' protocol", (
-            nn_4096, localize("lecot, the papers' protocol", "synthetic-4096", "--matcher", "lecot", *PAPER_PROTOCOL)),
+            nn_4096, localize("lecot, the papers' protocol", "synthetic-4096", "--matcher", "lecot-paper")),
             tables.render_matcher_rows, 50),
         Section("embedded-1024", "The embedded scene at 1024 keypoints, NN-ratio",
                 (localize("NN-ratio", "synthetic-1024", "--set", "extract.max_keypoints=1024"),),
                 tables.render_matcher_rows, 2),
         Section("strecha-night", "Strecha with night-like queries, every matcher", tuple(
             localize(m, "strecha-night", *STRECHA, "--night-queries", "100", *matcher_args(m))
-            for m in ("NN-ratio", *PRUNERS)), tables.render_matcher_rows, 40, needs=("../shared/data/strecha",)),
+            for m in ("NN-ratio", *RATIO_PRUNERS)), tables.render_matcher_rows, 40, needs=("../shared/data/strecha",)),
         Section("kitti2-night", "KITTI-2 with night-like queries, every matcher", tuple(
             localize(m, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *matcher_args(m))
-            for m in ("NN-ratio", *PRUNERS)), tables.render_matcher_rows, 40,
+            for m in ("NN-ratio", *RATIO_PRUNERS)), tables.render_matcher_rows, 40,
             needs=("../shared/data/train/kitti-2",)),
         Section("strecha-night-wide", "Strecha with night-like queries, wide candidates", tuple(
             localize(key, "strecha-night-wide", *STRECHA, "--night-queries", "100", *args)
-            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 60, needs=("../shared/data/strecha",)),
+            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 75, needs=("../shared/data/strecha",)),
         Section("kitti2-night-wide", "KITTI-2 with night-like queries, wide candidates", tuple(
             localize(key, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *args)
-            for key, args in WIDE_LOCALIZATION[:3]), tables.render_matcher_rows, 40,
+            for key, args in WIDE_LOCALIZATION[:4]), tables.render_matcher_rows, 60,
             needs=("../shared/data/train/kitti-2",)),
         Section("embedded-wide", "The embedded scene, wide candidates", tuple(
             localize(key, "synthetic-4096", *args) for key, args in WIDE_LOCALIZATION),
-            tables.render_matcher_rows, 90),
+            tables.render_matcher_rows, 75),
         Section("castle-pose", "Relative pose on castle-P19, every pruner and candidates", (
             CASTLE_DUMP,
             evaluate("ratio-mutual", "castle.h5", ("lecot:residual_or_logit", "oanet", "cne", "lecot"),
