@@ -61,11 +61,11 @@ BUNDLED = {
     "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth", "wide": "oanet_wide.pth"},
     "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth", "wide": "cne_wide.pth"},
 }
-"""The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given a
-pre-filtered set (the localization default), ``nn`` where it sees every 1-NN match (the papers), ``wide`` every
-1-NN match up to ratio 0.95 (``lecot_wide.pth``, ``oanet_wide.pth`` and ``cne_wide.pth``, trained with the side
-cues they record). A network whose
-weights won on both (model cards in ``matchers/weights/``) has one file for both."""
+"""The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given the
+NN-ratio matches (the ``*-ratio`` presets), ``nn`` where it sees every 1-NN match (the papers), ``wide`` every 1-NN
+match up to ratio 0.95 (the pruners' default presets; ``lecot_wide.pth``, ``oanet_wide.pth`` and ``cne_wide.pth``,
+trained with the side cues they record). A network whose weights won on two kinds (model cards in
+``matchers/weights/``) has one file for both."""
 
 
 def candidate_kind(conf: dict) -> str:
@@ -132,7 +132,7 @@ def weights_sha256(name: str, conf: dict) -> str | None:
 
 
 PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none"}
-"""The candidate settings of the pruners' papers (every 1-NN match), as opposed to the localization default."""
+"""The candidate settings of the pruners' papers (every 1-NN match), as opposed to the localization presets."""
 
 WIDE_PROTOCOL = {"ratio_threshold": WIDE_RATIO_THRESHOLD, "do_mutual_check": False}
 """The wide candidates: every 1-NN match up to the loose ratio, for a network that sees side information."""
