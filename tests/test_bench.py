@@ -107,6 +107,27 @@ def test_batches_group_equal_shapes_and_calibration(tmp_path):
     assert [(names[0], names[1]), (names[0], names[2])] in batches
 
 
+def test_scale_bench_refuses_an_unknown_rate_matcher_before_running(tmp_path, capsys):
+    from loc_pipeline.bench import scale as bench_scale
+    assert bench_scale.main(["--rate-matchers", "NN-ratio", "lecot-fast", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--rate-matchers" in err and "lecot-fast" in err and "lecot-ratio" in err
+    assert not (tmp_path / "scale.json").exists()
+
+
+def test_scale_plan_has_a_match_row_for_every_rated_preset():
+    from loc_pipeline.bench import scale as bench_scale
+    stages = dict.fromkeys(bench_scale.STAGES, 1.0)
+    rows = [{"size": 12, "mode": "ray-1", "stage_total_s": 7.0, "stages_s": stages}]
+    rates = {"extract_img_per_s": 2.0, "NN-ratio_pairs_per_s": 4.0, "lecot_pairs_per_s": 0.1,
+             "lecot-ratio_pairs_per_s": 0.5, "images": 10}
+    hours = bench_scale.plan(rows, rates)["hours_1_worker"]
+    pairs = bench_scale.AACHEN_V11["db_pairs"] + bench_scale.AACHEN_V11["loc_pairs"]
+    assert hours["match (lecot)"] == pytest.approx(pairs / 0.1 / 3600)
+    assert hours["match (lecot)"] / hours["match (lecot-ratio)"] == pytest.approx(5.0)
+    assert {"match (NN-ratio)", "match (lecot)", "match (lecot-ratio)"} <= set(hours)
+
+
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed: pip install -e '.[ray]'")
 def test_scale_bench_compares_local_and_ray_and_plans_aachen(tmp_path):
     from loc_pipeline.bench import scale as bench_scale

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-from .. import extract, match
+from .. import config, extract, match
 from ..datasets import synthetic
 from .machine import machine
 from ..formats.io import h5_differences, read_pairs, write_pairs
@@ -99,7 +99,8 @@ def summarize(size: int, mode: str, run: dict, out: Path, reference: Path | None
 
 
 def rates_at(keypoints: int, work: Path, images: Path, names: list[str], matchers: list[str]) -> dict:
-    """Per-item rates of extraction and matching at Aachen's settings, one process, torch on 1 thread."""
+    """Per-item rates of extraction and of matching with each ``--matcher`` preset of ``matchers`` at Aachen's
+    settings, one process, torch on 1 thread."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -109,10 +110,11 @@ def rates_at(keypoints: int, work: Path, images: Path, names: list[str], matcher
         out = {"extract_img_per_s": len(names) / (time.perf_counter() - start), "images": len(names)}
         pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
         for name in matchers:
-            subset = pairs if name == "nearest_neighbor" else pairs[:16]
+            conf = config.matcher_conf(name)
+            subset = pairs if conf["name"] == "nearest_neighbor" else pairs[:16]
             path = write_pairs(work / f"pairs-{name}.txt", subset)
             start = time.perf_counter()
-            match.main({"name": name}, path, feats, work / f"matches-{name}.h5")
+            match.main(conf, path, feats, work / f"matches-{name}.h5")
             out[f"{name}_pairs_per_s"] = len(subset) / (time.perf_counter() - start)
             out[f"{name}_pairs"] = len(subset)
     finally:
@@ -132,9 +134,9 @@ def plan(rows: list[dict], rates: dict) -> dict:
     loc_per_query = (one["stages_s"]["localize"] or 0) / queries_for(largest)
     retrieval_per_img = (one["stages_s"]["pairs_loc"] or 0) / (largest + queries_for(largest))
     hours = {"extract": (a["db_images"] + a["queries"]) / rates["extract_img_per_s"] / 3600}
-    for name in ("nearest_neighbor", "lecot"):
-        if f"{name}_pairs_per_s" in rates:
-            hours[f"match ({name})"] = (a["db_pairs"] + a["loc_pairs"]) / rates[f"{name}_pairs_per_s"] / 3600
+    for key, per_s in rates.items():
+        if key.endswith("_pairs_per_s"):
+            hours[f"match ({key[:-len('_pairs_per_s')]})"] = (a["db_pairs"] + a["loc_pairs"]) / per_s / 3600
     hours["retrieval (VLAD + re-rank)"] = retrieval_per_img * (a["db_images"] + a["queries"]) / 3600
     hours["triangulate"] = tri_per_img * a["db_images"] / 3600
     hours["localize"] = loc_per_query * a["queries"] / 3600
@@ -196,7 +198,8 @@ def parse_args(argv):
     p.add_argument("--keypoints", type=int, default=1024, help="keypoints per image of the scaling runs")
     p.add_argument("--matcher", default="NN-mutual", help="the scaling runs' --matcher preset (default NN-mutual)")
     p.add_argument("--rate-keypoints", type=int, default=4096, help="keypoints of the rates the plan uses")
-    p.add_argument("--rate-matchers", nargs="+", default=["nearest_neighbor", "lecot"])
+    p.add_argument("--rate-matchers", nargs="+", default=["NN-ratio", "lecot", "lecot-ratio"],
+                   help="--matcher presets whose matching rates the plan uses (default NN-ratio lecot lecot-ratio)")
     p.add_argument("--out", type=Path, default=Path("outputs") / "bench_scale",
                    help="folder for scale.json and scale.md, the only files written (default outputs/bench_scale)")
     return p.parse_args(argv)
@@ -207,6 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if "local" not in args.modes:
         print("error: --modes must include local (the reference of every comparison)", file=sys.stderr)
+        return 2
+    try:
+        [config.matcher_conf(name) for name in [args.matcher, *args.rate_matchers]]
+    except config.ConfigError as err:
+        print(f"error: --matcher / --rate-matchers: {err}", file=sys.stderr)
         return 2
     started = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
