@@ -11,7 +11,7 @@ import pycolmap
 import pytest
 
 pytest.importorskip("matplotlib")
-from loc_pipeline import viz  # noqa: E402
+from loc_pipeline import config, viz  # noqa: E402
 from loc_pipeline.formats.io import write_poses, write_query_list  # noqa: E402
 
 
@@ -256,19 +256,30 @@ def _synthetic_pair(n: int, n_true: int, seed: int = 0) -> "viz.PairData":
         kp = rng.uniform([0, 0], [640, 480], size=(n, 2)).astype(np.float32)
         feats.append({"keypoints": torch.from_numpy(kp)[None],
                       "descriptors": torch.from_numpy(d / np.linalg.norm(d, axis=0))[None],
-                      "scores": torch.ones(1, n), "image_size": torch.tensor([[640, 480]])})
+                      "scores": torch.ones(1, n), "image_size": torch.tensor([[640, 480]]),
+                      "scales": torch.from_numpy(rng.uniform(1, 8, size=(1, n)).astype(np.float32)),
+                      "oris": torch.from_numpy(rng.uniform(-180, 180, size=(1, n)).astype(np.float32))})
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     return viz.PairData(("a.jpg", "b.jpg"), (image(0), image(1)), tuple(feats), (K, K), (None, None))
 
 
-@pytest.mark.parametrize("conf", [{}, {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none",
-                                       "decision": "residual"}], ids=["default", "paper"])
+WIDE_PRESET = {k: v for k, v in config.matcher_conf("lecot").items() if k != "name"}
+
+
+PAPER = {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none", "decision": "residual"}
+
+
+@pytest.mark.parametrize("conf", [{}, PAPER, WIDE_PRESET], ids=["registry", "paper", "preset"])
 @pytest.mark.parametrize("n_true", [200, 20], ids=["pruned", "small-input"])
 def test_lecot_stages_final_mask_is_the_matchers_decision(conf, n_true):
     pair = _synthetic_pair(300, n_true)
     run = viz.run_matcher("lecot", pair, {"weights": "bundled", **conf})
     stages = viz.lecot_stages(run["model"], pair)
     np.testing.assert_array_equal(stages["masks"][-1], run["kept"])
-    assert len(stages["masks"]) == (2 if n_true == 20 and not conf else 4)  # given, [N/2, N/4,] kept
-    if conf:
+    small = stages["masks"][0].sum() < run["model"].net.min_points
+    assert len(stages["masks"]) == (2 if small else 4)  # given, [N/2, N/4,] kept
+    assert small == (n_true == 20 and not conf), "only the NN-ratio candidates of the small-input pair are too few"
+    if conf is PAPER:
         assert stages["masks"][0].sum() == 300
+    if conf is WIDE_PRESET and not small:
+        assert "wide candidates (ratio ≤ 0.95)" in stages["captions"][0] and "then prosac" in stages["captions"][-1]

@@ -126,7 +126,7 @@ def run_matcher(name: str, pair: PairData, conf: Mapping | None = None) -> dict:
     """Run a registered matcher on the pair.
 
     Returns ``matches`` (M, 2), ``scores`` (M,), ``scores0`` (N0,), ``kept`` (which 1-NN candidates it kept),
-    ``weights`` ('bundled', 'random', a path or None) and the ``model``.
+    ``weights`` ('bundled', 'random', a path or None), the registry ``name`` and the ``model``.
     """
     import matchers
     import torch
@@ -138,7 +138,7 @@ def run_matcher(name: str, pair: PairData, conf: Mapping | None = None) -> dict:
     idx = np.nonzero(m0 > -1)[0]
     cand = candidates(pair)
     return {"matches": np.stack([idx, m0[idx]], 1), "scores": s0[idx], "scores0": s0, "model": model,
-            "kept": m0[cand[:, 0]] == cand[:, 1], "weights": model.conf.get("weights")}
+            "kept": m0[cand[:, 0]] == cand[:, 1], "weights": model.conf.get("weights"), "name": name}
 
 
 def lecot_stages(model, pair: PairData) -> dict:
@@ -150,7 +150,7 @@ def lecot_stages(model, pair: PairData) -> dict:
     dropped, as ``small_input`` says.
     """
     import torch
-    from matchers.pruner import normalized_coordinates
+    from matchers.pruner import candidate_kind, normalized_coordinates
     data = pair_inputs(pair)
     cand, found = nn_candidates(pair)
     given = np.nonzero(model.given(found)[0].numpy())[0]
@@ -160,7 +160,9 @@ def lecot_stages(model, pair: PairData) -> dict:
         m = np.zeros(n_all, bool)
         m[given[local]] = True
         return m
-    label = ("NN-ratio candidates" if model.conf["ratio_threshold"] else "1-NN candidates") + f": N = {n}"
+    kind = candidate_kind(model.conf)
+    label = (f"wide candidates (ratio ≤ {model.conf['ratio_threshold']:g})" if kind == "wide" else
+             {"nn": "1-NN candidates", "ratio-mutual": "NN-ratio candidates"}[kind]) + f": N = {n}"
     if n < model.net.min_points:
         final = over_all(np.arange(n)) if model.conf["small_input"] == "nn" else np.zeros(n_all, bool)
         return {"candidates": cand, "masks": [over_all(np.arange(n)), final], "residuals": np.zeros(n),
@@ -176,7 +178,10 @@ def lecot_stages(model, pair: PairData) -> dict:
             "residuals": pruned.outputs["residuals"][0].float().numpy(),
             "captions": [label, f"after pruning block 1: N/2 = {int(masks[0].sum())}",
                          f"after pruning block 2: N/4 = {int(masks[1].sum())}",
-                         f"kept by the {model.conf['decision']} rule on all N: {int(final.sum())}"]}
+                         f"kept by the {model.conf['decision']} rule on all N"
+                         + (f", then {model.conf['ransac']}" if model.conf["ransac"] else "")
+                         + (f", at least {model.conf['min_matches']}" if model.conf["min_matches"] else "")
+                         + f": {int(final.sum())}"]}
 
 
 def precision_recall(kept: np.ndarray, gt_inlier: np.ndarray) -> tuple[float, float]:
