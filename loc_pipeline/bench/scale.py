@@ -212,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --modes must include local (the reference of every comparison)", file=sys.stderr)
         return 2
     try:
-        [config.matcher_conf(name) for name in [args.matcher, *args.rate_matchers]]
+        for name in [args.matcher, *args.rate_matchers]:
+            config.matcher_conf(name)
     except config.ConfigError as err:
         print(f"error: --matcher / --rate-matchers: {err}", file=sys.stderr)
         return 2
