@@ -11,8 +11,15 @@ wrong but consistent group first can end it on that group). ``magsac``: OpenCV U
 ``pycolmap``: pycolmap's LO-RANSAC. Every OpenCV method gets the identity camera, ``prob`` 0.999 and at most 1,000
 iterations (findEssentialMat's default; UsacParams' is 5,000); the threshold is in calibrated units for all:
 OpenCV compares it with the Sampson distance (USAC divides it by the mean focal length, 1 here), pycolmap's
-``max_error`` is divided by the focal length of its unit camera. USAC seeds its own generator (state 0) on every
-call, so ``prosac`` and ``magsac`` are deterministic; ``ransac`` draws from ``cv2.setRNGSeed``'s generator.
+``max_error`` is divided by the focal length of its unit camera. Every method is deterministic: USAC seeds its own
+generator (state 0) on every call, and OpenCV 5.1's ``cv2.RANSAC`` for essential matrices gives the same result
+whatever ``cv2.setRNGSeed`` was given.
+
+OpenCV 5.1's ``cv2.RANSAC`` aborts the whole estimate when one minimal sample is degenerate (a ``solvePoly``
+assertion), which the wide candidates, with no mutual check, make common: two candidates sharing a keypoint. Being
+deterministic, a plain retry aborts again, so a retry of ``ransac`` runs the same plain RANSAC (uniform sampling,
+inlier-count score, no local optimization) in USAC's framework, which rejects degenerate samples, with generator
+state 1, 2, …; the first attempt stays ``cv2.RANSAC``, so a pair that did not abort is unchanged.
 """
 from __future__ import annotations
 
@@ -28,6 +35,8 @@ ALIASES = {"opencv": "ransac"}
 """Other names of a method: the pruners' ``ransac: opencv`` is OpenCV's RANSAC."""
 MAX_ITERS = 1000
 PROB = 0.999
+RETRIES = 5
+"""Attempts of an OpenCV estimate that raises before it counts as no fit (module docstring)."""
 
 
 def check_method(method: str, key: str = "estimator") -> str:
@@ -39,12 +48,12 @@ def check_method(method: str, key: str = "estimator") -> str:
 
 
 def fit_essential(x0: np.ndarray, x1: np.ndarray, method: str = "ransac", threshold: float = RANSAC_THRESHOLD,
-                  confidence: np.ndarray | None = None, prob: float = PROB, retries: int = 1):
+                  confidence: np.ndarray | None = None, prob: float = PROB, retries: int = RETRIES):
     """(E, inlier mask (N,) bool) of an essential matrix fitted to calibrated points (N, 2) by ``method``, or
     (None, all False) when it cannot fit. E is OpenCV's stack of 3×3 solutions (several for ``ransac``) or
     pycolmap's one. ``confidence`` (N,), larger = better, orders the points for ``prosac`` (given order without
-    it). An OpenCV call that raises (OpenCV 5 on a degenerate minimal sample) is tried ``retries`` times, the
-    generator advanced."""
+    it). An OpenCV call that raises (OpenCV 5.1 on a degenerate minimal sample) is tried up to ``retries`` times;
+    ``ransac``'s retries are USAC's plain RANSAC with a new generator state each (module docstring)."""
     method = check_method(method)
     none = (None, np.zeros(len(x0), bool))
     if len(x0) < 5:
@@ -56,10 +65,15 @@ def fit_essential(x0: np.ndarray, x1: np.ndarray, method: str = "ransac", thresh
         order = np.argsort(-np.asarray(confidence, np.float64).reshape(-1), kind="stable")
         x0, x1 = x0[order], x1[order]
     E = mask = None
-    for _ in range(max(1, retries)):
+    for attempt in range(max(1, retries)):
         try:
-            E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=OPENCV_FLAGS[method], prob=prob,
-                                           threshold=threshold, maxIters=MAX_ITERS)
+            if method == "ransac" and attempt:
+                K, dist = np.eye(3), np.zeros((1, 5))
+                E, mask = cv2.findEssentialMat(x0, x1, K, K, dist, dist,
+                                               params=uniform_ransac_params(threshold, prob, attempt))
+            else:
+                E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=OPENCV_FLAGS[method], prob=prob,
+                                               threshold=threshold, maxIters=MAX_ITERS)
             break
         except cv2.error:
             E = mask = None
@@ -69,6 +83,17 @@ def fit_essential(x0: np.ndarray, x1: np.ndarray, method: str = "ransac", thresh
     if order is not None:
         keep = keep[np.argsort(order)]
     return E, keep
+
+
+def uniform_ransac_params(threshold: float, prob: float, state: int) -> "cv2.UsacParams":
+    """USAC's parameters for plain RANSAC (uniform samples, inlier count, no local optimization or polishing, at most
+    ``MAX_ITERS`` iterations) with generator state ``state``: ``ransac``'s retry after an abort."""
+    params = cv2.UsacParams()
+    params.threshold, params.confidence, params.maxIterations = threshold, prob, MAX_ITERS
+    params.sampler, params.score, params.loMethod = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_RANSAC, cv2.LOCAL_OPTIM_NULL
+    params.final_polisher = cv2.NONE_POLISHER
+    params.randomGeneratorState = int(state)
+    return params
 
 
 def _pycolmap(x0: np.ndarray, x1: np.ndarray, threshold: float):

@@ -54,6 +54,39 @@ def test_each_method_recovers_the_planted_pose(method):
     assert np.degrees(max(err_q, err_t)) < 2.0, f"{method}: pose off by {np.degrees(max(err_q, err_t)):.2f}°"
 
 
+def sharing(seed: int, n_in: int = 60, n_out: int = 100):
+    """Calibrated points of ``n_in`` inliers (no noise) and ``n_out`` outliers, half of which reuse an inlier's
+    keypoint in the second image, as wide candidates without the mutual check do."""
+    rng = np.random.default_rng(seed)
+    X = np.c_[rng.uniform(-1, 1, (n_in, 2)), rng.uniform(4, 8, n_in)]
+    R, t = cv2.Rodrigues(np.array([0.05, 0.2, 0.02]))[0], np.array([1.0, 0.1, 0.05])
+    Y = X @ R.T + t
+    x0, x1 = X[:, :2] / X[:, 2:], Y[:, :2] / Y[:, 2:]
+    o0, o1 = rng.uniform(-0.5, 0.5, (n_out, 2)), rng.uniform(-0.5, 0.5, (n_out, 2))
+    o1[: n_out // 2] = x1[rng.integers(0, n_in, n_out // 2)]
+    return np.r_[x0, o0], np.r_[x1, o1], np.arange(n_in + n_out) < n_in
+
+
+def test_ransac_retries_a_degenerate_sample_abort_with_a_new_generator_state():
+    """OpenCV 5.1's cv2.RANSAC aborts on a degenerate minimal sample, the same way on every call; fit_essential's
+    retry (USAC's plain RANSAC, new state) fits the scene instead of giving up."""
+    aborted = []
+    for seed in range(40):
+        x0, x1, inlier = sharing(seed)
+        try:
+            cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=estimators.PROB,
+                                 threshold=1e-3, maxIters=estimators.MAX_ITERS)
+        except cv2.error:
+            aborted.append(seed)
+    assert aborted, "no scene made cv2.RANSAC abort: the retry is untested"
+    for seed in aborted:
+        x0, x1, inlier = sharing(seed)
+        assert estimators.fit_essential(x0, x1, "ransac", retries=1)[0] is None
+        E, keep = estimators.fit_essential(x0, x1, "ransac")
+        assert E is not None, f"scene {seed}: no fit after the retries"
+        assert keep[inlier].mean() >= 0.9 and keep[~inlier].mean() <= 0.05, f"scene {seed}"
+
+
 def test_prosac_returns_the_mask_in_the_callers_order():
     x0, x1, _, _, inlier = planted(seed=2)
     confidence = np.random.default_rng(3).uniform(size=len(x0))
