@@ -103,7 +103,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, required=True, help="an OANet-format dump (format 3)")
     p.add_argument("--max-pairs", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0, help="cv2 RNG seed for RANSAC, set before each method")
+    p.add_argument("--seed", type=int, default=0,
+                   help="cv2.setRNGSeed before each method (OpenCV 5.1's estimators do not draw from it: "
+                        "matchers.estimators)")
     p.add_argument("--estimator", choices=tuple(ESTIMATOR_LABELS), default="ransac",
                    help="the pose estimator of both rows (matchers.estimators); prosac orders AdaLAM's matches by "
                         "its confidence and NN-ratio's by the ratio")

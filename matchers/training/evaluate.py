@@ -253,7 +253,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-baselines", action="store_true")
     p.add_argument("--no-ransac", action="store_true")
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0, help="cv2 RNG seed for RANSAC")
+    p.add_argument("--seed", type=int, default=0,
+                   help="cv2.setRNGSeed before each method (OpenCV 5.1's estimators do not draw from it: "
+                        "matchers.estimators)")
     p.add_argument("--workers", type=int, default=1, help="evaluate the methods in this many processes")
     p.add_argument("--candidates", choices=CANDIDATES, default="nn",
                    help="what the networks see: every 1-NN correspondence (nn, the OANet protocol), only those that "
