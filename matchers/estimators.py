@@ -18,8 +18,8 @@ whatever ``cv2.setRNGSeed`` was given.
 OpenCV 5.1's ``cv2.RANSAC`` aborts the whole estimate when one minimal sample is degenerate (a ``solvePoly``
 assertion), which the wide candidates, with no mutual check, make common: two candidates sharing a keypoint. Being
 deterministic, a plain retry aborts again, so a retry of ``ransac`` runs the same plain RANSAC (uniform sampling,
-inlier-count score, no local optimization) in USAC's framework, which rejects degenerate samples, with generator
-state 1, 2, …; the first attempt stays ``cv2.RANSAC``, so a pair that did not abort is unchanged.
+inlier-count score, no local optimization or polishing) in USAC's framework, which did not abort on these pairs,
+with generator state 1, 2, …; the first attempt stays ``cv2.RANSAC``, so a pair that did not abort is unchanged.
 """
 from __future__ import annotations
 
