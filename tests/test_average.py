@@ -73,8 +73,8 @@ def test_other_cues_other_shapes_one_file_and_unreadable_files_are_refused_by_na
 
 def test_the_command_line_exits_2_naming_the_file(tmp_path, capsys):
     checkpoint(tmp_path / "a.pth", 0)
-    torch.save({"weights": {}}, tmp_path / "b.pth")
+    torch.save({"weights": {}, "side": ALL}, tmp_path / "b.pth")
     with pytest.raises(SystemExit) as e:
         main(["--model", "lecot", "--ckpts", str(tmp_path / "a.pth"), str(tmp_path / "b.pth"),
               "--out", str(tmp_path / "soup.pth")])
-    assert e.value.code == 2 and "b.pth: has no 'state_dict'" in capsys.readouterr().err
+    assert e.value.code == 2 and "b.pth: its tensors differ" in capsys.readouterr().err

@@ -1,40 +1,35 @@
 """Average the weights of checkpoints fine-tuned from one start (a uniform "model soup") into one weight file.
 
 ``python -m matchers.training.average --model lecot --ckpts a.pth b.pth c.pth --out soup.pth``.
-Every input is a training checkpoint or an exported file (``{'state_dict', ...}``); they must hold the same
-tensors and the same side cues. Floating tensors (BatchNorm's running statistics included) are averaged in
-float64; integer buffers such as ``num_batches_tracked`` are taken from the first file. The output has
-``export``'s layout, float16 unless ``--fp32``, so the matchers and ``train --init`` read it as they read an
-exported checkpoint.
+Every input is what a matcher's ``weights`` reads (a training checkpoint, an exported file, a state_dict), read
+as the matchers read it (``matchers.nets._checkpoint``); they must hold the same tensors and the same side cues.
+Floating tensors (BatchNorm's running statistics included) are averaged in float64; integer buffers such as
+``num_batches_tracked`` are taken from the first file. The output has ``export``'s layout, float16 unless
+``--fp32``, so the matchers and ``train --init`` read it as they read an exported checkpoint.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import pickle
 from pathlib import Path
 from typing import Sequence
 
 import torch
+
+from matchers.nets._checkpoint import read_checkpoint, read_meta
 
 
 class AverageError(ValueError):
     """The checkpoints cannot be averaged: the message names the file and the key."""
 
 
-def _load(path: Path) -> dict:
+def _load(path: Path) -> tuple[dict, tuple[str, ...]]:
+    """(state_dict, side cues) of a checkpoint or weight file, as the matchers read them."""
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
-        raise AverageError(f"{path}: cannot be read as a torch checkpoint ({e})") from e
-    if not isinstance(ck, dict) or not isinstance(ck.get("state_dict"), dict):
-        raise AverageError(f"{path}: has no 'state_dict' (a training checkpoint or an exported file is needed)")
-    return ck
-
-
-def _side(ck: dict) -> tuple[str, ...]:
-    side = ck.get("side") or (ck.get("meta") or {}).get("side") or ()
-    return tuple(side)
+        state, _ = read_checkpoint(path)
+    except (OSError, RuntimeError, TypeError, EOFError) as e:
+        raise AverageError(f"{path}: cannot be read as a checkpoint ({e})") from e
+    return state, tuple(read_meta(path).get("side") or ())
 
 
 def average_state_dicts(states: Sequence[dict], names: Sequence[str]) -> dict:
@@ -64,12 +59,11 @@ def average(paths: Sequence[str | Path], out: str | Path, meta: dict | None = No
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise AverageError("--ckpts: at least two checkpoints are needed to average")
-    cks = [_load(p) for p in paths]
-    sides = [_side(ck) for ck in cks]
+    states, sides = zip(*(_load(p) for p in paths))
     for path, side in zip(paths[1:], sides[1:]):
         if side != sides[0]:
             raise AverageError(f"{path}: side cues {list(side)} differ from {paths[0]}'s {list(sides[0])}")
-    state = average_state_dicts([ck["state_dict"] for ck in cks], [str(p) for p in paths])
+    state = average_state_dicts(states, [str(p) for p in paths])
     dtype = torch.float32 if fp32 else torch.float16
     state = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in state.items()}
     info = {"dtype": str(dtype).removeprefix("torch."), "average_of": [str(p) for p in paths]}
