@@ -197,6 +197,16 @@ def test_val_metric_with_ransac_selects_and_logs(tiny_dump, tmp_path):
     assert summary["best_acc"] == max(float(r["val_mAP5_ransac"]) for r in vals)
 
 
+def test_val_metric_with_prosac_selects_and_logs_its_own_column(tiny_dump, tmp_path):
+    args = ["--val", str(tiny_dump), "--val-every", "2", "--val-metric", "mAP5_prosac"]
+    summary = _train("cne", tiny_dump, tmp_path, 4, args)
+    with open(tmp_path / "log.csv") as f:
+        vals = [r for r in csv.DictReader(f) if r["val_mAP5"]]
+    assert len(vals) == 2 and not any(r["val_mAP5_ransac"] for r in vals)
+    assert all(0.0 <= float(r["val_mAP5_prosac"]) <= 1.0 for r in vals)
+    assert summary["best_acc"] == max(float(r["val_mAP5_prosac"]) for r in vals)
+
+
 @pytest.mark.skipif(not __import__("matchers.training.train", fromlist=["cpu_has_bf16"]).cpu_has_bf16(),
                     reason="this CPU has no bf16 units (AVX512-BF16 / AMX): --amp on CPU is refused there")
 def test_cpu_bf16_autocast_trains(tiny_dump, tmp_path):

@@ -34,8 +34,11 @@ from .losses import LOSSES
 RELEASED = {"warmup_iters": 100000, "milestones": (200000, 400000), "gamma": 0.4, "warmup_factor": 0.01,
             "total": 500000}
 CSV_FIELDS = ["iteration", "loss", "cls", "geo", "lr", "skipped", "val_mAP5", "val_mAP20", "val_precision",
-              "val_recall", "val_fscore", "elapsed_s", "val_mAP5_ransac"]
-VAL_METRICS = ("mAP20_noransac", "mAP5_ransac")
+              "val_recall", "val_fscore", "elapsed_s", "val_mAP5_ransac", "val_mAP5_prosac"]
+VAL_METRICS = ("mAP20_noransac", "mAP5_ransac", "mAP5_prosac")
+"""``--val-metric``: mAP20° without a robust estimator (the released criterion), or mAP5° of the pose that OpenCV's
+RANSAC or USAC's PROSAC (the pruner presets' post-step, sampling by the network's confidence) fits to the kept
+matches."""
 VAL_DECISION = {"nn": "residual", "ratio-mutual": LeCoT.default_conf["decision"],
                 "wide": LeCoT.default_conf["decision"]}
 """LeCoT's inlier decision during validation, by candidates: the paper's residual rule on every 1-NN match (the
@@ -121,8 +124,9 @@ def _to(batch: dict, device: torch.device) -> dict:
 
 
 def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bool = False,
-             candidates: str = "nn", decision: str = "residual", side=()) -> dict:
-    """mAP without RANSAC (the released criterion), with RANSAC when asked, and P/R/F on the validation pairs."""
+             candidates: str = "nn", decision: str = "residual", side=(), estimator: str = "ransac") -> dict:
+    """mAP without RANSAC (the released criterion), with ``estimator``'s pose when ``ransac``, and P/R/F on the
+    validation pairs; the estimated pose's metrics keep the ``_ransac`` suffix whichever estimator fits it."""
     was = net.training
     net.eval()
     dev = next(net.parameters()).device
@@ -130,7 +134,7 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bo
     if cpu:
         net.cpu()
     rows = evaluate_model(net, name, pairs, ransac=ransac, max_corr=max_corr, rng=np.random.default_rng(0),
-                          candidates=candidates, decision=decision, side=side)
+                          candidates=candidates, decision=decision, side=side, estimator=estimator)
     if cpu:
         net.to(dev)
     net.train(was)
@@ -351,9 +355,14 @@ def validate_and_select(state: State, a, val_pairs: list[dict], log: Log, record
     """Validate at ``state.it``, log the row, keep ``model_best.pth`` on (``--val-metric``, F-score); a summary."""
     if not val_pairs:
         return ""
-    m = validate(state.net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric == "mAP5_ransac",
-                 candidates=a.candidates, decision=VAL_DECISION[a.candidates], side=a.side)
-    log.row({"val_mAP5_ransac": m.get("mAP5_ransac", ""), "iteration": state.it, "lr": state.sched.lr(state.it - 1),
+    prosac = a.val_metric == "mAP5_prosac"
+    m = validate(state.net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric != "mAP20_noransac",
+                 candidates=a.candidates, decision=VAL_DECISION[a.candidates], side=a.side,
+                 estimator="prosac" if prosac else "ransac")
+    if prosac:
+        m = {k.replace("_ransac", "_prosac"): v for k, v in m.items()}
+    log.row({"val_mAP5_ransac": m.get("mAP5_ransac", ""), "val_mAP5_prosac": m.get("mAP5_prosac", ""),
+             "iteration": state.it, "lr": state.sched.lr(state.it - 1),
              "elapsed_s": round(elapsed, 1), "val_mAP5": m["mAP5_noransac"], "val_mAP20": m["mAP20_noransac"],
              "val_precision": m["precision"], "val_recall": m["recall"], "val_fscore": m["fscore"]})
     if (m[a.val_metric], m["fscore"]) > (state.best, state.best_f):
@@ -361,7 +370,7 @@ def validate_and_select(state: State, a, val_pairs: list[dict], log: Log, record
         state.save(a.out / "model_best.pth", record)
     return (f"[{state.it}] val mAP5 {100 * m['mAP5_noransac']:.2f} mAP20 {100 * m['mAP20_noransac']:.2f} "
             f"P {100 * m['precision']:.1f} R {100 * m['recall']:.1f} "
-            + (f"mAP5-RANSAC {100 * m['mAP5_ransac']:.2f} " if "mAP5_ransac" in m else "")
+            + "".join(f"{k[:4]}-{k[5:].upper()} {100 * m[k]:.2f} " for k in ("mAP5_ransac", "mAP5_prosac") if k in m)
             + f"(best {a.val_metric} {100 * state.best:.2f})")
 
 
@@ -418,8 +427,9 @@ def parse_args(argv=None):
                    help="use the released iteration numbers (100k warm-up, 200k/400k) instead of scaling to --iters")
     p.add_argument("--val-every", type=int, default=1000)
     p.add_argument("--val-metric", choices=VAL_METRICS, default="mAP20_noransac",
-                   help="model_best.pth criterion: mAP20 without RANSAC (released) or mAP5 with RANSAC "
-                        "(what the localization and pose tables use)")
+                   help="model_best.pth criterion: mAP20 without RANSAC (released), or mAP5 with RANSAC or "
+                        "with PROSAC in the order of the network's confidence (the pose tables' two estimators; "
+                        "PROSAC is the pruner presets' post-step)")
     p.add_argument("--val-pairs", type=int, default=None, help="validate on about K pairs spread evenly over the file")
     p.add_argument("--val-num-corr", type=int, default=None, help="subsample validation pairs to this many")
     p.add_argument("--save-every", type=int, default=1000)
