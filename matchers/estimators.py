@@ -20,6 +20,11 @@ assertion), which the wide candidates, with no mutual check, make common: two ca
 deterministic, a plain retry aborts again, so a retry of ``ransac`` runs the same plain RANSAC (uniform sampling,
 inlier-count score, no local optimization or polishing) in USAC's framework, which did not abort on these pairs,
 with generator state 1, 2, …; the first attempt stays ``cv2.RANSAC``, so a pair that did not abort is unchanged.
+
+Being deterministic, one estimate per pair is one draw of a random process: a pair near the edge of success
+succeeds or fails by its sample sequence, and any change of its input (another set of kept matches) draws anew.
+``draw`` k ≥ 1 of ``ransac`` is the same plain RANSAC in USAC with generator states of its own (k·``RETRIES`` + the
+attempt), so the relative-pose evaluator can average a pair over several draws; draw 0 is the estimate above.
 """
 from __future__ import annotations
 
@@ -48,13 +53,16 @@ def check_method(method: str, key: str = "estimator") -> str:
 
 
 def fit_essential(x0: np.ndarray, x1: np.ndarray, method: str = "ransac", threshold: float = RANSAC_THRESHOLD,
-                  confidence: np.ndarray | None = None, prob: float = PROB, retries: int = RETRIES):
+                  confidence: np.ndarray | None = None, prob: float = PROB, retries: int = RETRIES, draw: int = 0):
     """(E, inlier mask (N,) bool) of an essential matrix fitted to calibrated points (N, 2) by ``method``, or
     (None, all False) when it cannot fit. E is OpenCV's stack of 3×3 solutions (several for ``ransac``) or
     pycolmap's one. ``confidence`` (N,), larger = better, orders the points for ``prosac`` (given order without
     it). An OpenCV call that raises (OpenCV 5.1 on a degenerate minimal sample) is tried up to ``retries`` times;
-    ``ransac``'s retries are USAC's plain RANSAC with a new generator state each (module docstring)."""
+    ``ransac``'s retries are USAC's plain RANSAC with a new generator state each, and so is every attempt of its
+    ``draw`` k ≥ 1 (module docstring; only ``ransac`` has draws)."""
     method = check_method(method)
+    if draw and method != "ransac":
+        raise ValueError(f"draw {draw}: only 'ransac' has draws, not {method!r}")
     none = (None, np.zeros(len(x0), bool))
     if len(x0) < 5:
         return none
@@ -67,10 +75,11 @@ def fit_essential(x0: np.ndarray, x1: np.ndarray, method: str = "ransac", thresh
     E = mask = None
     for attempt in range(max(1, retries)):
         try:
-            if method == "ransac" and attempt:
+            if method == "ransac" and (attempt or draw):
                 K, dist = np.eye(3), np.zeros((1, 5))
+                state = draw * max(1, retries) + attempt
                 E, mask = cv2.findEssentialMat(x0, x1, K, K, dist, dist,
-                                               params=uniform_ransac_params(threshold, prob, attempt))
+                                               params=uniform_ransac_params(threshold, prob, state))
             else:
                 E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=OPENCV_FLAGS[method], prob=prob,
                                                threshold=threshold, maxIters=MAX_ITERS)

@@ -210,3 +210,34 @@ def test_evaluator_oracle_headroom_and_candidate_recall(small_dump, capsys):
     recall = {kind: float(rows[kind][4]) for kind in tev.RECALL_KINDS}
     assert recall["nn"] == 100.0
     assert recall["wide"] >= recall["ratio-mutual"] and recall["ratio-mutual"] < 100.0
+
+
+def test_ransac_draws_are_reproducible_fits_and_only_for_ransac():
+    """Draw k >= 1 of 'ransac' is USAC's plain RANSAC with states of its own: the same draw gives the same fit, and
+    the draws recover the planted inliers; other methods have no draws."""
+    x0, x1, _, _, inlier = planted(seed=3)
+    fits = {k: estimators.fit_essential(x0, x1, "ransac", draw=k)[1] for k in (1, 2)}
+    assert np.array_equal(fits[1], estimators.fit_essential(x0, x1, "ransac", draw=1)[1])
+    for keep in fits.values():
+        assert keep[inlier].mean() >= 0.9 and keep[~inlier].mean() <= 0.05
+    with pytest.raises(ValueError, match="only 'ransac' has draws"):
+        estimators.fit_essential(x0, x1, "prosac", draw=1)
+
+
+def test_evaluator_draws_table_averages_draw_zero_and_the_others(small_dump, capsys):
+    """--draws K adds mean ± sd over K RANSAC draws, whose draw 0 is the main table's row; refused off RANSAC."""
+    args = ["--data", str(small_dump), "--model", "--threads", "1", "--oracle"]
+    assert tev.main(args + ["--draws", "3"]) == 0
+    out = capsys.readouterr().out
+    main_table, draws = out.split("RANSAC draws each")[0].split("| method | mAP5° RANSAC, mean")
+    first = {line.split("|")[1].strip(): float(line.split("|")[5]) for line in main_table.splitlines()
+             if line.startswith("| ") and "method" not in line and "---" not in line}
+    pairs = tdata.read_pairs(small_dump)
+    rows = tev.evaluate_baseline(pairs, ratio=0.8, mutual=True, draws=3)
+    per_draw = metrics.summarize(rows)["mAP5_ransac_draws"]
+    assert len(per_draw) == 3 and 100 * per_draw[0] == pytest.approx(first["NN-ratio(0.8, mutual) + RANSAC"], abs=0.01)
+    line = next(x for x in draws.splitlines() if x.startswith("| NN-ratio(0.8, mutual) + RANSAC |"))
+    assert line.split("|")[2].strip().startswith(f"{100 * np.mean(per_draw):.2f} ± ")
+    assert line.split("|")[-2].strip() == "0.0"
+    with pytest.raises(SystemExit):
+        tev.main(args + ["--draws", "3", "--estimator", "prosac"])

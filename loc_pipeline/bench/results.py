@@ -97,22 +97,27 @@ KITTI2_DUMP_V3 = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction",
                                "--out", "$RUNS/dumps/kitti2_val_v3.h5"), creates="$RUNS/dumps/kitti2_val_v3.h5")
 NO_POST_STEP = ("--set", "matcher.ransac=null")
 FLOOR_15 = ("--set", "matcher.min_matches=15")
+RANSAC_POST_STEP = ("--set", "matcher.ransac=opencv")
 WIDE_LOCALIZATION = (
     ("NN-ratio", ()),
     ("lecot without its post-step", ("--matcher", "lecot", *NO_POST_STEP)),
     ("lecot (the default: PROSAC post-step)", ("--matcher", "lecot")),
     ("lecot, PROSAC and at least 15 matches a pair", ("--matcher", "lecot", *FLOOR_15)),
+    ("lecot, RANSAC post-step", ("--matcher", "lecot", *RANSAC_POST_STEP)),
     ("oanet without its post-step", ("--matcher", "oanet", *NO_POST_STEP)),
     ("oanet (the default: PROSAC post-step)", ("--matcher", "oanet")),
     ("oanet, PROSAC and at least 15 matches a pair", ("--matcher", "oanet", *FLOOR_15)),
+    ("oanet, RANSAC post-step", ("--matcher", "oanet", *RANSAC_POST_STEP)),
     ("cne without its post-step", ("--matcher", "cne", *NO_POST_STEP)),
     ("cne (the default: PROSAC post-step)", ("--matcher", "cne")),
     ("cne, PROSAC and at least 15 matches a pair", ("--matcher", "cne", *FLOOR_15)),
+    ("cne, RANSAC post-step", ("--matcher", "cne", *RANSAC_POST_STEP)),
     ("AdaLAM", ("--matcher", "AdaLAM")),
 )
 """The localization rows of the wide candidates (the pruners' default presets): NN-ratio; LeCoT, OANet and CNe
 with side information on every 1-NN match up to ratio 0.95, without the presets' PROSAC post-step, with it (the
-default), and with it and COLMAP's 15-match floor per pair (``min_matches``); AdaLAM."""
+default), with it and COLMAP's 15-match floor per pair (``min_matches``), and with OpenCV's RANSAC as the post-step
+instead; AdaLAM."""
 EVAL = ("matchers.training.evaluate",)
 SEEDED = ("--threads", "1", "--seed", "0")
 
@@ -162,14 +167,14 @@ def sections() -> list[Section]:
             needs=("../shared/data/train/kitti-2",)),
         Section("strecha-night-wide", "Strecha with night-like queries, wide candidates", tuple(
             localize(key, "strecha-night-wide", *STRECHA, "--night-queries", "100", *args)
-            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 75, needs=("../shared/data/strecha",)),
+            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 85, needs=("../shared/data/strecha",)),
         Section("kitti2-night-wide", "KITTI-2 with night-like queries, wide candidates", tuple(
             localize(key, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *args)
-            for key, args in WIDE_LOCALIZATION[:4]), tables.render_matcher_rows, 60,
+            for key, args in WIDE_LOCALIZATION[:5]), tables.render_matcher_rows, 80,
             needs=("../shared/data/train/kitti-2",)),
         Section("embedded-wide", "The embedded scene, wide candidates", tuple(
             localize(key, "synthetic-4096", *args) for key, args in WIDE_LOCALIZATION),
-            tables.render_matcher_rows, 75),
+            tables.render_matcher_rows, 85),
         Section("castle-pose", "Relative pose on castle-P19, every pruner and candidates", (
             CASTLE_DUMP,
             evaluate("ratio-mutual", "castle.h5", ("lecot:residual_or_logit", "oanet", "cne", "lecot"),

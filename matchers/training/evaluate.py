@@ -15,6 +15,9 @@ whatever they decide (measured, not a matcher option: ``docs/results.md``). ``--
 fits the poses with OpenCV USAC instead of RANSAC (:mod:`matchers.estimators`); ``--oracle`` adds the estimator on
 the GT-consistent 1-NN matches and each method's share of the headroom above NN-ratio (0.8, mutual) that it
 closes; ``--candidate-recall`` prints how many of the GT-consistent 1-NN matches each kind of candidates holds.
+``--draws K`` scores each pair K times with RANSAC (generator states of their own) and adds mAP as mean ± sd over
+the draws: one estimate per pair is one draw, and a pair near the edge of success flips with any change of its
+input.
 """
 from __future__ import annotations
 
@@ -79,8 +82,9 @@ def predict(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch.Te
 
 def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
                    rng: np.random.Generator | None = None, decision: str = "residual",
-                   candidates: str = "nn", side=(), estimator: str = "ransac") -> list[dict]:
-    """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC) of one matcher (:func:`pruner`), or of a bare
+                   candidates: str = "nn", side=(), estimator: str = "ransac", draws: int = 1) -> list[dict]:
+    """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC; ``draws`` > 1: :func:`pose_draws`) of one
+    matcher (:func:`pruner`), or of a bare
     network (one being trained, fed the side cues ``side``), which then decides as matcher ``name`` with
     ``decision``. The pose with "RANSAC" is ``estimator``'s (:mod:`matchers.estimators`); ``prosac`` samples the
     kept matches in the order of the decision's confidence (of their ratio where the set is too small for the
@@ -103,11 +107,12 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
         if candidates == "union":
             pr["mask"] = pr["mask"] | candidate_mask(p, "ratio-mutual")[idx]
         rows.append(_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates in ("ratio-mutual", "wide"),
-                         estimator=estimator))
+                         estimator=estimator, draws=draws))
     return rows
 
 
-def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool, estimator: str = "ransac") -> dict:
+def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool, estimator: str = "ransac",
+         draws: int = 1) -> dict:
     """One pair's P/R (recall against every GT inlier of the 1-NN set when ``relative``) and pose errors."""
     if relative:
         tp = float(np.sum(pr["mask"] & (ys < GT_INLIER_THRESHOLD)))
@@ -125,11 +130,19 @@ def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool, estimat
         eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=pr["mask"], method=estimator,
                                         confidence=pr["confidence"])
         row.update(err_q_ransac=eq, err_t_ransac=et)
+        if draws > 1:
+            row["ransac_draws"] = pose_draws(xs, dR, dt, pr["mask"], draws)
     return row
 
 
+def pose_draws(xs: np.ndarray, dR, dt, mask: np.ndarray, draws: int) -> list[tuple[float, float]]:
+    """(err_q, err_t) of RANSAC's draws 1 … ``draws`` − 1 on the masked correspondences (``xs`` (N, 4)): the same
+    pair scored again with generator states of their own (:mod:`matchers.estimators`); draw 0 is the row's own."""
+    return [metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=mask, draw=k) for k in range(1, draws)]
+
+
 def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: bool = False,
-                      estimator: str = "ransac") -> list[dict]:
+                      estimator: str = "ransac", draws: int = 1) -> list[dict]:
     """NN (+ ratio test, + mutual check) + RANSAC rows; the mask is all correspondences, or those hloc's
     ``nearest_neighbor`` keeps with ``ratio_threshold: ratio`` and ``do_mutual_check: mutual``. ``estimator``
     fits the pose (``prosac`` samples by ascending ratio, best first)."""
@@ -142,17 +155,18 @@ def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: boo
             mask = stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), ratio, mutual)
         prec, rec = metrics.precision_recall(mask, ys)
         eq, et = _pose(p, mask, estimator)
-        rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et})
+        rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et, **_draws(p, mask, draws)})
     return rows
 
 
-def evaluate_oracle(pairs: list[dict], estimator: str = "ransac") -> list[dict]:
+def evaluate_oracle(pairs: list[dict], estimator: str = "ransac", draws: int = 1) -> list[dict]:
     """Rows of the estimator on the GT-consistent 1-NN matches (``ys < GT_INLIER_THRESHOLD``): what a perfect pruner
     of the 1-NN set hands it, the ceiling of every pruner on these candidates."""
     rows = []
     for p in pairs:
-        eq, et = _pose(p, p["ys"].reshape(-1) < GT_INLIER_THRESHOLD, estimator)
-        rows.append({"err_q_ransac": eq, "err_t_ransac": et})
+        mask = p["ys"].reshape(-1) < GT_INLIER_THRESHOLD
+        eq, et = _pose(p, mask, estimator)
+        rows.append({"err_q_ransac": eq, "err_t_ransac": et, **_draws(p, mask, draws)})
     return rows
 
 
@@ -161,6 +175,14 @@ def _pose(p: dict, mask: np.ndarray, estimator: str) -> tuple[float, float]:
     xs = p["xs"].reshape(-1, 4)
     return metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask,
                                   method=estimator, confidence=-p["ratios"].reshape(-1))
+
+
+def _draws(p: dict, mask: np.ndarray, draws: int) -> dict:
+    """A baseline's or the oracle's ``ransac_draws`` on a pair's masked 1-NN matches; nothing for one draw."""
+    if draws <= 1:
+        return {}
+    return {"ransac_draws": pose_draws(p["xs"].reshape(-1, 4), p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask,
+                                       draws)}
 
 
 RECALL_KINDS = ("nn", "wide", "ratio-mutual")
@@ -232,6 +254,27 @@ def markdown_table(results: list[tuple[str, dict]], num_pairs: int, estimator: s
     return "\n".join(lines)
 
 
+def draws_table(results: list[tuple[str, dict]], num_pairs: int) -> str:
+    """Markdown table of the RANSAC draws (``--draws``): mAP5° and mAP20° as mean ± sd over the draws, mAP5°'s
+    range, and the headroom closed by the means where the oracle and NN-ratio(0.8, mutual) rows are there."""
+    rows = [(name, s) for name, s in results if "mAP5_ransac_draws" in s]
+    if not rows:
+        return ""
+    means = [(name, {"mAP5_ransac": float(np.mean(s["mAP5_ransac_draws"]))}) for name, s in rows]
+    headroom = headroom_closed(means)
+    k = len(rows[0][1]["mAP5_ransac_draws"])
+    lines = ["| method | mAP5° RANSAC, mean ± sd | range | mAP20° RANSAC, mean ± sd | headroom closed (mean) |",
+             "|---|---|---|---|---|"]
+    for name, s in rows:
+        m5, m20 = 100 * np.asarray(s["mAP5_ransac_draws"]), 100 * np.asarray(s["mAP20_ransac_draws"])
+        closed = f"{100 * headroom[name]:.1f}" if name in headroom else "—"
+        lines.append(f"| {name} | {m5.mean():.2f} ± {m5.std(ddof=1):.2f} | {m5.min():.2f}–{m5.max():.2f} | "
+                     f"{m20.mean():.2f} ± {m20.std(ddof=1):.2f} | {closed} |")
+    lines.append(f"\n{num_pairs} pairs, {k} RANSAC draws each (draw 0: the table above; draws 1–{k - 1}: USAC's "
+                 "plain RANSAC with generator states of their own, matchers.estimators); values in %.")
+    return "\n".join(lines)
+
+
 def headroom_closed(results: list[tuple[str, dict]], estimator: str = "ransac") -> dict[str, float]:
     """Each method's share of the mAP5° gap between NN-ratio(0.8, mutual) and the oracle that it closes; empty
     without both rows or when the oracle is no better."""
@@ -268,17 +311,22 @@ def main(argv=None) -> int:
     p.add_argument("--oracle", action="store_true",
                    help=f"add the row '{ORACLE}' (the estimator on the 1-NN matches with ys < "
                         f"{GT_INLIER_THRESHOLD:g}) and the column 'headroom closed'")
+    p.add_argument("--draws", type=int, default=1,
+                   help="score each pair's pose K times with RANSAC (draw 0 as without it, then USAC's plain RANSAC "
+                        "with generator states of their own) and add a table of mAP as mean ± sd over the draws")
     p.add_argument("--candidate-recall", action="store_true",
                    help="also print the share of the GT-consistent 1-NN matches each kind of candidates contains")
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
+    if a.draws < 1 or (a.draws > 1 and (a.estimator != "ransac" or a.no_ransac)):
+        p.error(f"--draws {a.draws}: a whole number >= 1, above 1 only with --estimator ransac")
     jobs = [(name, a.weights[i] if a.weights else None) for i, name in enumerate(a.model)]
     if not a.no_baselines:
         jobs += [(baseline, None) for baseline in BASELINES]
     if a.oracle:
         jobs.append((ORACLE, None))
-    spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads, a.candidates, a.estimator)
+    spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads, a.candidates, a.estimator, a.draws)
     if a.workers > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
@@ -291,6 +339,8 @@ def main(argv=None) -> int:
     pairs = _load_pairs(a.data, a.max_pairs)
     headroom = headroom_closed(results, a.estimator) if a.oracle else None
     print(markdown_table(results, len(pairs), a.estimator, headroom))
+    if a.draws > 1:
+        print("\n" + draws_table(results, len(pairs)))
     if a.candidate_recall:
         print("\n" + recall_table(candidate_recall(pairs), len(pairs)))
     return 0
@@ -316,7 +366,7 @@ def baseline_label(name: str, estimator: str = "ransac") -> str:
 def _run_job(job, spec):
     """One method (network, baseline or oracle) on the dump; returns (name, summary) or None if its weights are
     absent (or, for the mutual NN-ratio baseline, the dump's reverse ratios)."""
-    (name, weights), (data, max_pairs, seed, ransac, threads, candidates, estimator) = job, spec
+    (name, weights), (data, max_pairs, seed, ransac, threads, candidates, estimator, draws) = job, spec
     if threads:
         torch.set_num_threads(threads)
     fixed = name in BASELINES or name == ORACLE
@@ -334,8 +384,8 @@ def _run_job(job, spec):
     cv2.setRNGSeed(seed)
     t0 = time.time()
     if fixed:
-        rows = (evaluate_oracle(pairs, estimator) if name == ORACLE
-                else evaluate_baseline(pairs, **BASELINES[name], estimator=estimator))
+        rows = (evaluate_oracle(pairs, estimator, draws) if name == ORACLE
+                else evaluate_baseline(pairs, **BASELINES[name], estimator=estimator, draws=draws))
         name = baseline_label(name, estimator)
     else:
         model, _, decision = name.partition(":")
@@ -344,7 +394,8 @@ def _run_job(job, spec):
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
-        rows = evaluate_model(matcher, model, pairs, ransac=ransac, candidates=candidates, estimator=estimator)
+        rows = evaluate_model(matcher, model, pairs, ransac=ransac, candidates=candidates, estimator=estimator,
+                              draws=draws)
         if candidates == "ratio-mutual":
             name = f"{name} on {NN_RATIO_MUTUAL} candidates"
         elif candidates == "union":

@@ -66,23 +66,24 @@ def _recover_pose(E, p1, p2, mask=None):
 
 
 def find_essential(p1: np.ndarray, p2: np.ndarray, threshold: float = RANSAC_THRESHOLD, prob: float = 0.999,
-                   retries: int = 5, method: str = "ransac", confidence: np.ndarray | None = None):
+                   retries: int = 5, method: str = "ransac", confidence: np.ndarray | None = None, draw: int = 0):
     """E by ``method`` (:func:`matchers.estimators.fit_essential`: K = I; ``confidence`` orders the points for
     ``prosac``) on normalized points; (E stack, uint8 mask (N, 1)) or (None, None).
 
     OpenCV 5 aborts the whole RANSAC when one minimal sample is degenerate (solvePoly assertion); the call is
     retried, with the RNG advanced, up to ``retries`` times before the pair counts as a failure.
     """
-    E, keep = fit_essential(p1, p2, method, threshold, confidence, prob, retries)
+    E, keep = fit_essential(p1, p2, method, threshold, confidence, prob, retries, draw)
     if E is None:
         return None, None
     return E, keep.astype(np.uint8).reshape(-1, 1)
 
 
 def eval_decompose(p1s, p2s, dR, dt, mask=None, threshold: float = RANSAC_THRESHOLD, prob: float = 0.999,
-                   method: str = "ransac", confidence: np.ndarray | None = None):
-    """E by ``method`` on the masked points (``confidence``, over all points, orders them for ``prosac``),
-    recoverPose per 3×3 candidate keeping most inliers → (err_q, err_t)."""
+                   method: str = "ransac", confidence: np.ndarray | None = None, draw: int = 0):
+    """E by ``method`` (its ``draw``, :func:`matchers.estimators.fit_essential`) on the masked points
+    (``confidence``, over all points, orders them for ``prosac``), recoverPose per 3×3 candidate keeping most
+    inliers → (err_q, err_t)."""
     p1s = np.ascontiguousarray(p1s, np.float64)
     p2s = np.ascontiguousarray(p2s, np.float64)
     if mask is not None:
@@ -90,7 +91,7 @@ def eval_decompose(p1s, p2s, dR, dt, mask=None, threshold: float = RANSAC_THRESH
         confidence = None if confidence is None else np.asarray(confidence).reshape(-1)[mask]
     if len(p1s) < 5:
         return FAIL
-    E, inl = find_essential(p1s, p2s, threshold, prob, method=method, confidence=confidence)
+    E, inl = find_essential(p1s, p2s, threshold, prob, method=method, confidence=confidence, draw=draw)
     if E is None:
         return FAIL
     best, R, t = 0, None, None
@@ -144,7 +145,8 @@ def precision_recall(pred: np.ndarray, ys: np.ndarray, th: float = GT_INLIER_THR
 
 
 def summarize(rows: list[dict]) -> dict:
-    """Average per-pair P/R over pairs, F from the means, mAP5/mAP20 with and without RANSAC."""
+    """Average per-pair P/R over pairs, F from the means, mAP5/mAP20 with and without RANSAC, and with RANSAC per
+    draw (``mAP5_ransac_draws``, draw 0 first) where the rows hold ``ransac_draws``."""
     out = {}
     if rows and "prec" in rows[0]:
         p = float(np.mean([r["prec"] for r in rows]))
@@ -155,4 +157,10 @@ def summarize(rows: list[dict]) -> dict:
             m = pose_map([x[f"err_q_{kind}"] for x in rows], [x[f"err_t_{kind}"] for x in rows])
             out[f"mAP5_{kind}"] = m["mAP5"]
             out[f"mAP20_{kind}"] = m["mAP20"]
+    if rows and "ransac_draws" in rows[0]:
+        per_draw = [pose_map([x["err_q_ransac"] for x in rows], [x["err_t_ransac"] for x in rows])]
+        per_draw += [pose_map([x["ransac_draws"][k][0] for x in rows], [x["ransac_draws"][k][1] for x in rows])
+                     for k in range(len(rows[0]["ransac_draws"]))]
+        out["mAP5_ransac_draws"] = [m["mAP5"] for m in per_draw]
+        out["mAP20_ransac_draws"] = [m["mAP20"] for m in per_draw]
     return out
