@@ -128,7 +128,8 @@ def evaluate(key: str, data: str, models: tuple[str, ...], *args: str) -> Step:
 
 def headroom_steps(data: str) -> tuple[Step, ...]:
     """The headroom table's rows on one dump: every pruner on both candidate kinds with RANSAC and PROSAC, the
-    baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators."""
+    baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators; then
+    the wide rows again over ten RANSAC draws a pair (``--draws``)."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
     steps = [evaluate(f"{kind} {est}", data, nets, "--candidates", kind, "--oracle", "--estimator", est,
                       *(("--candidate-recall",) if kind == "wide" and est == "ransac" else ()))
@@ -140,6 +141,8 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
                            "--estimator", est) for kind in ("nn", "ratio-mutual")]
         steps.append(Step(f"adalam {est}", ("matchers.training.adalam_eval", "--data", f"$RUNS/dumps/{data}",
                                             "--estimator", est)))
+    steps.append(evaluate("wide ransac draws", data, nets, "--candidates", "wide", "--oracle", "--estimator", "ransac",
+                          "--draws", "10"))
     return tuple(steps)
 
 
@@ -212,7 +215,7 @@ def sections() -> list[Section]:
             needs=("../shared/data/train/kitti-2",)),
         Section("headroom", "The headroom above NN-ratio: wide candidates, side information, estimators", (
             HARD20_DUMP, KITTI2_DUMP_V3, *headroom_steps("hard20.h5"), *headroom_steps("kitti2_val_v3.h5")),
-            tables.render_evaluator_rows, 240, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
+            tables.render_evaluator_rows, 260, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
         Section("dumps", "Bundled weights on dumps of the pipeline's features", (
             KITTI2_DUMP_V2,
             evaluate("nn", "kitti2_val_v2.h5", PRUNERS, "--candidates", "nn"),

@@ -143,28 +143,53 @@ def render_pooled_rows(section, raw: Path, runs: Path) -> str:
     return "\n".join(lines)
 
 
+DRAWS_HEAD = "| method | mAP5° RANSAC, mean ± sd |"
+"""How the evaluator's table of RANSAC draws (``--draws``) begins."""
+
+
 def evaluator_rows(path: Path) -> tuple[list[str], str]:
-    """The method rows and the ``N pairs; values in %.`` line of one evaluator run's printed table."""
+    """The method rows and the ``N pairs; values in %.`` line of one evaluator run's main printed table."""
     if not path.exists():
         raise TableError(f"{path}: missing (the evaluator's printed table)")
     lines = path.read_text().splitlines()
-    rows = [s for s in lines if s.startswith("| ") and not s.startswith("| method |")]
-    footer = [s for s in lines if s.endswith("pairs; values in %.")]
-    if not rows or not footer:
+    end = next((i for i, s in enumerate(lines) if s.endswith("pairs; values in %.")), None)
+    rows = [s for s in lines[:end] if s.startswith("| ") and not s.startswith("| method |")]
+    if not rows or end is None:
         raise TableError(f"{path}: no evaluator table in it")
-    return rows, footer[-1]
+    return rows, lines[end]
+
+
+def draws_rows(path: Path) -> tuple[list[str], str]:
+    """The rows and the footer of one evaluator run's table of RANSAC draws (``--draws``)."""
+    lines = path.read_text().splitlines() if path.exists() else []
+    start = next((i for i, s in enumerate(lines) if s.startswith(DRAWS_HEAD)), None)
+    if start is None:
+        raise TableError(f"{path}: no table of RANSAC draws in it")
+    rows = [s for s in lines[start + 2:] if s.startswith("| ")]
+    footer = next(s for s in lines[start:] if "RANSAC draws each" in s)
+    return rows, footer
 
 
 def render_evaluator_rows(section, raw: Path, runs: Path) -> str:
-    """Every evaluator run's rows in one table, in the order of the commands."""
-    rows, footer = [], ""
+    """Every evaluator run's rows in one table, in the order of the commands; the runs with ``--draws`` in a
+    second table of their draws."""
+    rows, footer, draws, draws_footer = [], "", [], ""
     for step in section.steps:
-        if step.argv[0] == "matchers.training.evaluate":
+        if step.argv[0] != "matchers.training.evaluate":
+            continue
+        if "--draws" in step.argv:
+            got, draws_footer = draws_rows(raw / f"{step.key}.stdout")
+            draws += got
+        else:
             got, footer = evaluator_rows(raw / f"{step.key}.stdout")
             rows += got
     head = ("| method | precision | recall | F-score | mAP5° RANSAC | mAP20° RANSAC | mAP5° no RANSAC | "
             "mAP20° no RANSAC |\n|---|---|---|---|---|---|---|---|")
-    return "\n".join([head, *rows, "", footer])
+    out = [head, *rows, "", footer]
+    if draws:
+        out += ["", DRAWS_HEAD + " range | mAP20° RANSAC, mean ± sd | headroom closed (mean) |",
+                "|---|---|---|---|---|", *draws, "", draws_footer]
+    return "\n".join(out)
 
 
 def render_custom(section, raw: Path, runs: Path) -> str:
