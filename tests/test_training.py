@@ -197,6 +197,20 @@ def test_val_metric_with_ransac_selects_and_logs(tiny_dump, tmp_path):
     assert summary["best_acc"] == max(float(r["val_mAP5_ransac"]) for r in vals)
 
 
+def test_val_draws_select_on_the_mean_over_ransac_draws(tiny_dump, tmp_path):
+    args = ["--val", str(tiny_dump), "--val-every", "2", "--val-metric", "mAP5_ransac", "--val-draws", "3"]
+    summary = _train("cne", tiny_dump, tmp_path, 2, args)
+    with open(tmp_path / "log.csv") as f:
+        vals = [float(r["val_mAP5_ransac"]) for r in csv.DictReader(f) if r["val_mAP5_ransac"]]
+    from matchers.training.evaluate import load_model
+    from matchers.training.train import validate
+    net = load_model("cne", tmp_path / "model_best.pth")
+    m = validate(net, "cne", tdata.read_pairs(tiny_dump), None, ransac=True, draws=3)
+    assert len(vals) == 1 and summary["best_acc"] == pytest.approx(vals[0]) and vals[0] == pytest.approx(m["mAP5_ransac"])
+    with pytest.raises(SystemExit):
+        parse_args(["--model", "cne", "--train", str(tiny_dump), "--iters", "1", "--val-draws", "3"])
+
+
 def test_val_metric_with_prosac_selects_and_logs_its_own_column(tiny_dump, tmp_path):
     args = ["--val", str(tiny_dump), "--val-every", "2", "--val-metric", "mAP5_prosac"]
     summary = _train("cne", tiny_dump, tmp_path, 4, args)

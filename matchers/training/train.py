@@ -124,9 +124,12 @@ def _to(batch: dict, device: torch.device) -> dict:
 
 
 def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bool = False,
-             candidates: str = "nn", decision: str = "residual", side=(), estimator: str = "ransac") -> dict:
+             candidates: str = "nn", decision: str = "residual", side=(), estimator: str = "ransac",
+             draws: int = 1) -> dict:
     """mAP without RANSAC (the released criterion), with ``estimator``'s pose when ``ransac``, and P/R/F on the
-    validation pairs; the estimated pose's metrics keep the ``_ransac`` suffix whichever estimator fits it."""
+    validation pairs; the estimated pose's metrics keep the ``_ransac`` suffix whichever estimator fits it. With
+    ``draws`` > 1 (RANSAC only) ``mAP5_ransac`` and ``mAP20_ransac`` are the means over that many RANSAC draws a
+    pair (:func:`matchers.training.evaluate.pose_draws`)."""
     was = net.training
     net.eval()
     dev = next(net.parameters()).device
@@ -134,11 +137,15 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bo
     if cpu:
         net.cpu()
     rows = evaluate_model(net, name, pairs, ransac=ransac, max_corr=max_corr, rng=np.random.default_rng(0),
-                          candidates=candidates, decision=decision, side=side, estimator=estimator)
+                          candidates=candidates, decision=decision, side=side, estimator=estimator, draws=draws)
     if cpu:
         net.to(dev)
     net.train(was)
-    return metrics.summarize(rows)
+    m = metrics.summarize(rows)
+    for key in ("mAP5_ransac", "mAP20_ransac"):
+        if f"{key}_draws" in m:
+            m[key] = float(np.mean(m.pop(f"{key}_draws")))
+    return m
 
 
 @dataclass
@@ -358,7 +365,7 @@ def validate_and_select(state: State, a, val_pairs: list[dict], log: Log, record
     prosac = a.val_metric == "mAP5_prosac"
     m = validate(state.net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric != "mAP20_noransac",
                  candidates=a.candidates, decision=VAL_DECISION[a.candidates], side=a.side,
-                 estimator="prosac" if prosac else "ransac")
+                 estimator="prosac" if prosac else "ransac", draws=a.val_draws)
     if prosac:
         m = {k.replace("_ransac", "_prosac"): v for k, v in m.items()}
     log.row({"val_mAP5_ransac": m.get("mAP5_ransac", ""), "val_mAP5_prosac": m.get("mAP5_prosac", ""),
@@ -432,6 +439,9 @@ def parse_args(argv=None):
                         "PROSAC is the pruner presets' post-step)")
     p.add_argument("--val-pairs", type=int, default=None, help="validate on about K pairs spread evenly over the file")
     p.add_argument("--val-num-corr", type=int, default=None, help="subsample validation pairs to this many")
+    p.add_argument("--val-draws", type=int, default=1,
+                   help="with --val-metric mAP5_ransac: the mean over this many RANSAC draws a pair (one draw is "
+                        "one estimate of a random process; docs/results.md)")
     p.add_argument("--save-every", type=int, default=1000)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
@@ -444,7 +454,10 @@ def parse_args(argv=None):
     p.add_argument("--stop-at", type=int, default=None,
                    help="interrupt at this iteration (checkpointed; continue with --resume and the same --iters)")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if a.val_draws < 1 or (a.val_draws > 1 and a.val_metric != "mAP5_ransac"):
+        p.error(f"--val-draws {a.val_draws}: a whole number >= 1, above 1 only with --val-metric mAP5_ransac")
+    return a
 
 
 def train(a) -> dict:
