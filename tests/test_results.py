@@ -142,6 +142,26 @@ def test_evaluator_rows_are_kept_as_printed(tmp_path):
     assert lines[-1] == "108 pairs; values in %."
 
 
+def test_a_draws_run_gives_a_second_table_and_not_main_rows(tmp_path):
+    """An evaluator run with --draws prints the main table and then the draws table; the section's main table
+    takes the other runs' rows only, and the draws rows go to a table of their own."""
+    from matchers.training.evaluate import draws_table, markdown_table
+
+    one = {"mAP5_ransac": 0.5, "mAP5_ransac_draws": [0.5, 0.7, 0.6], "mAP20_ransac_draws": [0.6, 0.8, 0.7]}
+    (tmp_path / "ratio-mutual.stdout").write_text(markdown_table([("lecot", {"mAP5_ransac": 0.9})], 10) + "\n")
+    (tmp_path / "nn.stdout").write_text(markdown_table([("lecot", one)], 10) + "\n\n"
+                                        + draws_table([("lecot", one)], 10) + "\n")
+    steps = registry()["castle-pose"].steps
+    draws_step = results.Step("nn", (*steps[-1].argv, "--draws", "3"))
+    section = results.Section("x", "X", (*steps[:-1], draws_step), results_tables.render_evaluator_rows, 1)
+    text = section.render(section, tmp_path, tmp_path)
+    main, draws = text.split(results_tables.DRAWS_HEAD)
+    assert [line for line in main.splitlines() if line.startswith("| lecot")] == \
+        ["| lecot | — | — | — | 90.00 | — | — | — |"]
+    assert "| lecot | 60.00 ± 10.00 | 50.00–70.00 | 70.00 ± 10.00 | — |" in draws
+    assert "10 pairs, 3 RANSAC draws each" in draws
+
+
 def test_amp_lines_become_the_doc_row(tmp_path):
     (tmp_path / "amp.stdout").write_text(
         "LeCoT, N = 2000, 1 thread(s): fp32 606 ms, bf16 autocast 327 ms (1.85x)\n"
