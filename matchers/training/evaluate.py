@@ -84,11 +84,10 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
                    rng: np.random.Generator | None = None, decision: str = "residual",
                    candidates: str = "nn", side=(), estimator: str = "ransac", draws: int = 1) -> list[dict]:
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC; ``draws`` > 1: :func:`pose_draws`) of one
-    matcher (:func:`pruner`), or of a bare
-    network (one being trained, fed the side cues ``side``), which then decides as matcher ``name`` with
-    ``decision``. The pose with "RANSAC" is ``estimator``'s (:mod:`matchers.estimators`); ``prosac`` samples the
-    kept matches in the order of the decision's confidence (of their ratio where the set is too small for the
-    network)."""
+    matcher (:func:`pruner`), or of a bare network (one being trained, fed the side cues ``side``), which then
+    decides as matcher ``name`` with ``decision``. The pose with "RANSAC" is ``estimator``'s
+    (:mod:`matchers.estimators`); ``prosac`` samples the kept matches in the order of the decision's confidence (of
+    their ratio where the set is too small for the network)."""
     if not isinstance(model, PrunerMatcher):
         conf = {"decision": decision} if name == "lecot" else {}
         model = matchers.get(name).around(model, {**conf, "side": list(side)})
