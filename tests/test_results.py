@@ -142,9 +142,9 @@ def test_evaluator_rows_are_kept_as_printed(tmp_path):
     assert lines[-1] == "108 pairs; values in %."
 
 
-def test_a_draws_run_gives_a_second_table_and_not_main_rows(tmp_path):
-    """An evaluator run with --draws prints the main table and then the draws table; the section's main table
-    takes the other runs' rows only, and the draws rows go to a table of their own."""
+def test_a_draws_run_gives_its_rows_and_a_second_table_of_its_draws(tmp_path):
+    """An evaluator run with --draws prints the main table and then the draws table; its main rows join the other
+    runs' in the section's main table, and its draws rows go to a table of their own, header as printed."""
     from matchers.training.evaluate import draws_table, markdown_table
 
     one = {"mAP5_ransac": 0.5, "mAP5_ransac_draws": [0.5, 0.7, 0.6], "mAP20_ransac_draws": [0.6, 0.8, 0.7]}
@@ -157,7 +157,8 @@ def test_a_draws_run_gives_a_second_table_and_not_main_rows(tmp_path):
     text = section.render(section, tmp_path, tmp_path)
     main, draws = text.split(results_tables.DRAWS_HEAD)
     assert [line for line in main.splitlines() if line.startswith("| lecot")] == \
-        ["| lecot | — | — | — | 90.00 | — | — | — |"]
+        ["| lecot | — | — | — | 90.00 | — | — | — |", "| lecot | — | — | — | 50.00 | — | — | — |"]
+    assert draws.startswith(" range | mAP20° RANSAC, mean ± sd | headroom closed (mean) |\n|---|---|---|---|---|\n")
     assert "| lecot | 60.00 ± 10.00 | 50.00–70.00 | 70.00 ± 10.00 | — |" in draws
     assert "10 pairs, 3 RANSAC draws each" in draws
 

@@ -128,11 +128,11 @@ def evaluate(key: str, data: str, models: tuple[str, ...], *args: str) -> Step:
 
 def headroom_steps(data: str) -> tuple[Step, ...]:
     """The headroom table's rows on one dump: every pruner on both candidate kinds with RANSAC and PROSAC, the
-    baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators; then
-    the wide rows again over ten RANSAC draws a pair (``--draws``)."""
+    baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators; the
+    wide rows with RANSAC are also scored over ten RANSAC draws a pair (``--draws``)."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
     steps = [evaluate(f"{kind} {est}", data, nets, "--candidates", kind, "--oracle", "--estimator", est,
-                      *(("--candidate-recall",) if kind == "wide" and est == "ransac" else ()))
+                      *(("--candidate-recall", "--draws", "10") if kind == "wide" and est == "ransac" else ()))
              for kind in ("ratio-mutual", "wide") for est in ("ransac", "prosac")]
     ngransac = ("cne", "cne")
     weights = ("--weights", "ngransac-rs-r1.00", "ngransac-rs-r0.80")
@@ -141,8 +141,6 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
                            "--estimator", est) for kind in ("nn", "ratio-mutual")]
         steps.append(Step(f"adalam {est}", ("matchers.training.adalam_eval", "--data", f"$RUNS/dumps/{data}",
                                             "--estimator", est)))
-    steps.append(evaluate("wide ransac draws", data, nets, "--candidates", "wide", "--oracle", "--estimator", "ransac",
-                          "--draws", "10"))
     return tuple(steps)
 
 

@@ -159,36 +159,34 @@ def evaluator_rows(path: Path) -> tuple[list[str], str]:
     return rows, lines[end]
 
 
-def draws_rows(path: Path) -> tuple[list[str], str]:
-    """The rows and the footer of one evaluator run's table of RANSAC draws (``--draws``)."""
+def draws_rows(path: Path) -> tuple[list[str], list[str], str]:
+    """The header lines, rows and footer of one evaluator run's table of RANSAC draws (``--draws``), as printed."""
     lines = path.read_text().splitlines() if path.exists() else []
     start = next((i for i, s in enumerate(lines) if s.startswith(DRAWS_HEAD)), None)
     if start is None:
         raise TableError(f"{path}: no table of RANSAC draws in it")
-    rows = [s for s in lines[start + 2:] if s.startswith("| ")]
-    footer = next(s for s in lines[start:] if "RANSAC draws each" in s)
-    return rows, footer
+    end = next(i for i in range(start, len(lines)) if "RANSAC draws each" in lines[i])
+    rows = [s for s in lines[start + 2:end] if s.startswith("| ")]
+    return lines[start:start + 2], rows, lines[end]
 
 
 def render_evaluator_rows(section, raw: Path, runs: Path) -> str:
-    """Every evaluator run's rows in one table, in the order of the commands; the runs with ``--draws`` in a
-    second table of their draws."""
-    rows, footer, draws, draws_footer = [], "", [], ""
+    """Every evaluator run's rows in one table, in the order of the commands; the rows of the runs with
+    ``--draws`` also in a second table of their draws."""
+    rows, footer, draws, draws_head, draws_footer = [], "", [], [], ""
     for step in section.steps:
         if step.argv[0] != "matchers.training.evaluate":
             continue
+        got, footer = evaluator_rows(raw / f"{step.key}.stdout")
+        rows += got
         if "--draws" in step.argv:
-            got, draws_footer = draws_rows(raw / f"{step.key}.stdout")
+            draws_head, got, draws_footer = draws_rows(raw / f"{step.key}.stdout")
             draws += got
-        else:
-            got, footer = evaluator_rows(raw / f"{step.key}.stdout")
-            rows += got
     head = ("| method | precision | recall | F-score | mAP5° RANSAC | mAP20° RANSAC | mAP5° no RANSAC | "
             "mAP20° no RANSAC |\n|---|---|---|---|---|---|---|---|")
     out = [head, *rows, "", footer]
     if draws:
-        out += ["", DRAWS_HEAD + " range | mAP20° RANSAC, mean ± sd | headroom closed (mean) |",
-                "|---|---|---|---|---|", *draws, "", draws_footer]
+        out += ["", *draws_head, *draws, "", draws_footer]
     return "\n".join(out)
 
 
