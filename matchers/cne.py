@@ -54,9 +54,7 @@ class CNe(PrunerMatcher):
 
     def decide(self, out):
         logits, cut = out["logits"][-1].float(), self.threshold()
-        if isinstance(self.net, NGRansacNet):
-            return logits > cut, torch.sigmoid(logits - cut)
-        return logits > cut, torch.sigmoid(logits)
+        return logits > cut, torch.sigmoid(logits - cut)
 
     def score(self, out):
         return out["logits"][-1].float()

@@ -17,14 +17,16 @@ class LeCoT(PrunerMatcher):
 
     - ``residual`` (the paper's rule): symmetric epipolar distance to the estimated E below
       ``inlier_threshold`` (official 1e-4, ``GT_INLIER_THRESHOLD``). A wrong E discards every candidate of the pair.
-    - ``logit``: the first block's refined logit over all N candidates above 0, independent of E.
+    - ``logit``: the first block's refined logit over all N candidates above ``logit_threshold`` (0 by default),
+      independent of E.
     - ``residual_or_logit`` (default): either, so a pair with a wrong E keeps what the network trusts. Chosen on
       the NN-ratio candidates on held-out KITTI-2 (``docs/results.md``, ``--only kitti2-pose`` and ``kitti2-night``).
 
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
     """
 
-    default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit"}
+    default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit",
+                    "logit_threshold": 0.0}
     weights_name = "lecot"
 
     def _init(self, conf):
@@ -45,7 +47,8 @@ class LeCoT(PrunerMatcher):
         if self.conf["decision"] == "residual":
             return by_residual, residual_score
         logits = out["logits"][1].float()
-        by_logit, logit_score = logits > 0, torch.sigmoid(logits)
+        cut = float(self.conf["logit_threshold"])
+        by_logit, logit_score = logits > cut, torch.sigmoid(logits - cut)
         if self.conf["decision"] == "logit":
             return by_logit, logit_score
         return by_residual | by_logit, torch.maximum(residual_score, logit_score)

@@ -1,4 +1,4 @@
-"""OANet (Zhang et al., ICCV 2019): order-aware network with differentiable pooling; inlier ⇔ logit > 0."""
+"""OANet (Zhang et al., ICCV 2019): order-aware network with differentiable pooling; inlier ⇔ logit > ``inlier_threshold``."""
 from __future__ import annotations
 
 import torch
@@ -39,8 +39,8 @@ class OANet(PrunerMatcher):
         return checked_sides(OANetNet.load_official(path), side_channels, path)
 
     def decide(self, out):
-        logits = out["logits"][-1].float()
-        return logits > self.conf["inlier_threshold"], torch.sigmoid(logits)
+        logits, cut = out["logits"][-1].float(), float(self.conf["inlier_threshold"])
+        return logits > cut, torch.sigmoid(logits - cut)
 
     def score(self, out):
         return out["logits"][-1].float()

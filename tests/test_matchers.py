@@ -274,6 +274,21 @@ def test_lecot_decisions_residual_logit_and_their_union():
         matchers.get("lecot")({"weights": "random", "decision": "vote"})
 
 
+@pytest.mark.parametrize("name,key", [("lecot", "logit_threshold"), ("oanet", "inlier_threshold"),
+                                      ("cne", "inlier_threshold")])
+def test_the_logit_cut_decides_and_centres_the_confidence(name, key):
+    """A pruner keeps exactly the candidates whose logit is above its cut, and its confidence is 0.5 at the cut, so
+    PROSAC's order is the logit's whatever the cut."""
+    logits = torch.tensor([[-3.0, -0.2, 0.4, 0.9, 1.1, 2.5]])
+    out = {"logits": [logits, logits], "residuals": torch.full_like(logits, 1.0)}
+    for cut in (0.0, 1.0):
+        conf = {"weights": "random", key: cut, **({"decision": "logit"} if name == "lecot" else {})}
+        keep, confidence = matchers.get(name)(conf).decide(out)
+        assert keep.tolist() == (logits > cut).tolist()
+        torch.testing.assert_close(confidence, torch.sigmoid(logits - cut))
+        assert (confidence[keep] > 0.5).all() and (confidence[~keep] <= 0.5).all()
+
+
 def test_matches_of_other_weights_are_never_reused(tmp_path):
     """The matches file's tag and provenance carry a digest of the weights, so replacing a checkpoint (or an
     updated bundled file) gives new matches, not the old ones."""

@@ -289,6 +289,44 @@ def test_evaluate_lecot_decisions_as_rows(tiny_dump, capsys):
     assert recall[2] >= max(recall[0], recall[1]) - 1e-9  # the union keeps at least what either keeps
 
 
+def test_evaluate_model_spec_sets_the_logit_cut(tiny_dump, capsys):
+    from matchers.training import evaluate as tev
+    assert tev.parse_model_spec("lecot:logit@1.5") == ("lecot", "logit", 1.5)
+    assert tev.parse_model_spec("oanet@-0.5") == ("oanet", "residual", -0.5)
+    assert tev.parse_model_spec("cne") == ("cne", "residual", None)
+    assert tev.pruner("lecot", None, "wide", "logit", 1.0).conf["logit_threshold"] == 1.0
+    assert tev.pruner("oanet", None, "wide", cut=2.0).conf["inlier_threshold"] == 2.0
+    with pytest.raises(SystemExit):
+        tev.main(["--model", "lecot@high", "--data", str(tiny_dump)])
+    assert "lecot@high" in capsys.readouterr().err
+    assert tev.main(["--model", "lecot:logit@-50", "lecot:logit@50", "--data", str(tiny_dump), "--max-pairs", "3",
+                     "--no-baselines", "--threads", "1"]) == 0
+    rows = {r.split("|")[1].strip(): r.split("|") for r in capsys.readouterr().out.splitlines()
+            if r.startswith("| lecot")}
+    assert float(rows["lecot:logit@-50"][3]) > 0 and float(rows["lecot:logit@50"][3]) == 0  # recall: all, none
+
+
+def test_cut_sweep_rows_are_the_evaluators_at_each_cut(tiny_dump, capsys):
+    """One network pass decided under several cuts gives, cut for cut, the rows ``evaluate --model lecot:logit@CUT``
+    prints after a pass of its own."""
+    from matchers.training import cut_sweep
+    from matchers.training import evaluate as tev
+    args = ["--data", str(tiny_dump), "--max-pairs", "3", "--threads", "1"]
+    assert tev.main(["--model", "lecot:logit@-0.5", "lecot:logit@0.5", "--no-baselines", *args]) == 0
+    rows = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| lecot")]
+    assert cut_sweep.main(["--model", "lecot:logit", "--cuts", "-0.5", "0.5", "--draws", "1", "--candidates", "nn",
+                           *args]) == 0
+    swept = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| -0.5") or
+             r.startswith("| 0.5")]
+    assert len(rows) == len(swept) == 2
+    for ev_row, sw_row in zip(rows, swept):
+        assert [ev_row[2], ev_row[3], ev_row[5]] == [sw_row[2], sw_row[3], sw_row[8]]  # precision, recall, mAP5°
+    assert float(swept[0][4]) >= float(swept[1][4])  # a lower cut keeps at least as many
+    with pytest.raises(SystemExit):
+        cut_sweep.main(["--model", "lecot", "--cuts", "0", *args])
+    assert "residual rule" in capsys.readouterr().err
+
+
 def test_ratio_mutual_candidates_restrict_training_pairs(tiny_dump, tmp_path):
     pair = tdata.read_pairs(tiny_dump)[0]
     keep = tdata.candidate_mask(pair, "ratio-mutual")

@@ -6,7 +6,8 @@ baselines NN + RANSAC, NN-ratio(0.8) + RANSAC and NN-ratio(0.8, mutual) + RANSAC
 decides as its registered matcher does (:meth:`matchers.pruner.PrunerMatcher.prune`, without the RANSAC
 post-step); without RANSAC the pose is recovered from its ê on the correspondences it scores highest. Plain
 ``lecot`` is the paper's rule; ``lecot:logit`` and ``lecot:residual_or_logit`` evaluate the matcher's other inlier
-decisions (``matchers.lecot``). ``--candidates ratio-mutual`` feeds the networks only the correspondences hloc's
+decisions (``matchers.lecot``); ``@CUT`` after a name (``lecot:logit@1``, ``oanet@2``) sets the cut on the network's
+logit (LeCoT's ``logit_threshold``, OANet's and CNe's ``inlier_threshold``). ``--candidates ratio-mutual`` feeds the networks only the correspondences hloc's
 NN-ratio (0.8, mutual) keeps, as the localization configs' pre-filter does (``data.candidate_mask``: it needs
 a dump with ``ratios1``); recall is still counted against every ground-truth inlier of the 1-NN set, and a pair
 with fewer candidates than the network accepts keeps them all (the matcher's ``small_input: nn``).
@@ -44,10 +45,15 @@ CANDIDATE_CONF = {"ratio-mutual": {}, "nn": PAPER_PROTOCOL, "union": PAPER_PROTO
 candidates (the candidates themselves are the dump's, chosen by :func:`candidate_mask`)."""
 
 
+CUT_KEYS = {"lecot": "logit_threshold", "oanet": "inlier_threshold", "cne": "inlier_threshold"}
+"""The conf key of each network's cut on its logit (``NAME@CUT`` in ``--model``)."""
+
+
 def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
-           decision: str = "residual") -> PrunerMatcher:
+           decision: str = "residual", cut: float | None = None) -> PrunerMatcher:
     """The registered matcher ``name`` with ``weights`` (default: the bundled file selected for ``candidates``),
-    deciding by LeCoT's ``decision`` (the paper's ``residual`` by default), without the RANSAC post-step."""
+    deciding by LeCoT's ``decision`` (the paper's ``residual`` by default) and, if given, the logit ``cut``
+    (``CUT_KEYS``), without the RANSAC post-step."""
     if name not in MODELS:
         raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
     if name != "lecot" and decision != "residual":
@@ -55,7 +61,19 @@ def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
     conf = {"weights": str(weights) if weights else "bundled", **CANDIDATE_CONF[candidates], "ransac": None}
     if name == "lecot":
         conf["decision"] = decision
+    if cut is not None:
+        conf[CUT_KEYS[name]] = cut
     return matchers.get(name)(conf).eval()
+
+
+def parse_model_spec(spec: str) -> tuple[str, str, float | None]:
+    """(network, LeCoT decision, logit cut or None) of a ``--model`` entry ``NAME[:DECISION][@CUT]``."""
+    head, at, cut = spec.partition("@")
+    model, _, decision = head.partition(":")
+    try:
+        return model, decision or "residual", float(cut) if at else None
+    except ValueError:
+        raise ValueError(f"--model {spec}: the cut after '@' must be a number, got {cut!r}") from None
 
 
 def build_model(name: str, side=()) -> torch.nn.Module:
@@ -288,7 +306,8 @@ def headroom_closed(results: list[tuple[str, dict]], estimator: str = "ransac") 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", nargs="*", default=list(MODELS),
-                   help="lecot, oanet, cne, lecot:logit, lecot:residual_or_logit (several allowed)")
+                   help="lecot, oanet, cne, lecot:logit, lecot:residual_or_logit, each with an optional @CUT on the "
+                        "network's logit, e.g. lecot:logit@1 (several allowed)")
     p.add_argument("--weights", nargs="*", default=None, help="one path per --model (default: bundled)")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--max-pairs", type=int, default=None)
@@ -318,6 +337,11 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
+    for spec in a.model:
+        try:
+            parse_model_spec(spec)
+        except ValueError as e:
+            p.error(str(e))
     if a.draws < 1 or (a.draws > 1 and (a.estimator != "ransac" or a.no_ransac)):
         p.error(f"--draws {a.draws}: a whole number >= 1, above 1 only with --estimator ransac")
     jobs = [(name, a.weights[i] if a.weights else None) for i, name in enumerate(a.model)]
@@ -387,9 +411,9 @@ def _run_job(job, spec):
                 else evaluate_baseline(pairs, **BASELINES[name], estimator=estimator, draws=draws))
         name = baseline_label(name, estimator)
     else:
-        model, _, decision = name.partition(":")
+        model, decision, cut = parse_model_spec(name)
         try:
-            matcher = pruner(model, weights, candidates, decision or "residual")
+            matcher = pruner(model, weights, candidates, decision, cut)
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None

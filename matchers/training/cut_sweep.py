@@ -1,0 +1,111 @@
+"""Sweep a pruner's cut on its logit over a dump, one network pass a pair: the calibration of the inlier decision.
+
+``python -m matchers.training.cut_sweep --model lecot:logit --data hard20.h5 --candidates wide --cuts 0 0.5 1 2
+--draws 10`` prints one row per cut with the relative-pose evaluator's numbers (``matchers.training.evaluate``):
+precision, recall, mAP5°/mAP20° with RANSAC as the mean ± sd over ``--draws`` draws a pair, draw 0 alone, and
+the matches kept per pair. Each row is what ``evaluate --model lecot:logit@CUT`` gives, without running the
+network once per cut: the network's outputs are decided again under each cut (LeCoT's ``logit_threshold``,
+OANet's and CNe's ``inlier_threshold``). A network's cut at 0 was not chosen for the RANSAC it feeds: on the wide
+candidates, where one candidate in five is consistent, a stricter cut can give the estimator a cleaner set.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from matchers.protocol import GT_INLIER_THRESHOLD
+
+from . import metrics
+from .data import candidate_mask, pair_quantities
+from .evaluate import CUT_KEYS, _load_pairs, _row, parse_model_spec, pruner
+
+SWEEP_CANDIDATES = ("nn", "wide", "ratio-mutual")
+
+
+def sweep(matcher, name: str, pairs: list[dict], cuts, candidates: str = "wide", draws: int = 10) -> dict:
+    """{cut: evaluator summary (``metrics.summarize``) plus ``kept`` (matches per pair)} of ``matcher`` (a
+    :func:`matchers.training.evaluate.pruner`) deciding under each cut of ``cuts``, one network pass a pair."""
+    key = CUT_KEYS[name]
+    rows = {cut: [] for cut in cuts}
+    kept = {cut: [] for cut in cuts}
+    for p in pairs:
+        xs_all, ys_all = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
+        idx = np.nonzero(candidate_mask(p, candidates))[0]
+        xs, ys = xs_all[idx], ys_all[idx]
+        dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
+        out = None
+        if len(xs) >= matcher.net.min_points:
+            out = matcher.prune(torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None],
+                                {k: v[None] for k, v in pair_quantities(p, idx).items()})
+        for cut in cuts:
+            if out is None:
+                pr = {"mask": np.ones(len(xs), bool), "E": None, "confidence": -p["ratios"].reshape(-1)[idx]}
+            else:
+                matcher.conf[key] = cut
+                mask, confidence = matcher.decide(out.outputs)
+                pr = {"mask": mask[0].cpu().numpy(), "E": out.outputs["essential"][0].double().cpu().numpy(),
+                      "scores": out.score[0].double().cpu().numpy(), "confidence": confidence[0].double().cpu().numpy()}
+            rows[cut].append(_row(pr, xs, ys, ys_all, dR, dt, ransac=True, relative=candidates != "nn",
+                                  draws=draws))
+            kept[cut].append(float(pr["mask"].sum()))
+    return {cut: {**metrics.summarize(rows[cut]), "kept": float(np.mean(kept[cut]))} for cut in cuts}
+
+
+def sweep_table(results: dict, spec: str, num_pairs: int, draws: int) -> str:
+    """Markdown table of :func:`sweep`: one row per cut."""
+    lines = [f"| {spec}, cut | precision | recall | matches kept per pair | mAP5° RANSAC, mean ± sd | range | "
+             "mAP20° RANSAC, mean | mAP5° RANSAC, draw 0 |", "|---" * 8 + "|"]
+    for cut, s in results.items():
+        m5 = 100 * np.asarray(s.get("mAP5_ransac_draws", [s["mAP5_ransac"]]))
+        m20 = 100 * np.asarray(s.get("mAP20_ransac_draws", [s["mAP20_ransac"]]))
+        sd = f" ± {m5.std(ddof=1):.2f}" if len(m5) > 1 else ""
+        lines.append(f"| {cut:g} | {100 * s['precision']:.2f} | {100 * s['recall']:.2f} | {s['kept']:.1f} | "
+                     f"{m5.mean():.2f}{sd} | {m5.min():.2f}–{m5.max():.2f} | {m20.mean():.2f} | "
+                     f"{100 * s['mAP5_ransac']:.2f} |")
+    lines.append(f"\n{num_pairs} pairs, {draws} RANSAC draw{'s' if draws > 1 else ''} each (draw 0: evaluate's "
+                 f"RANSAC; draws 1–{draws - 1}: matchers.estimators); precision against ys < {GT_INLIER_THRESHOLD:g}; "
+                 "values in %.")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", required=True, help="lecot:logit, lecot:residual_or_logit, oanet or cne")
+    p.add_argument("--weights", default=None, help="a weights file (default: the bundled one for --candidates)")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--candidates", choices=SWEEP_CANDIDATES, default="wide")
+    p.add_argument("--cuts", type=float, nargs="+", required=True, help="the cuts on the network's logit")
+    p.add_argument("--draws", type=int, default=10, help="RANSAC draws a pair (evaluate --draws)")
+    p.add_argument("--max-pairs", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None)
+    a = p.parse_args(argv)
+    try:
+        name, decision, cut = parse_model_spec(a.model)
+    except ValueError as e:
+        p.error(str(e))
+    if cut is not None:
+        p.error(f"--model {a.model}: give the cuts with --cuts, not '@'")
+    if name not in CUT_KEYS:
+        p.error(f"--model {a.model}: one of {', '.join(CUT_KEYS)}")
+    if name == "lecot" and decision == "residual":
+        p.error("--model lecot: the paper's residual rule has no logit cut; sweep lecot:logit or lecot:residual_or_logit")
+    if a.draws < 1:
+        p.error(f"--draws {a.draws}: a whole number >= 1")
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    pairs = _load_pairs(a.data, a.max_pairs, a.candidates)
+    matcher = pruner(name, a.weights, a.candidates, decision)
+    t0 = time.time()
+    results = sweep(matcher, name, pairs, a.cuts, a.candidates, a.draws)
+    print(f"{a.model} ({a.weights or 'bundled'}): {time.time() - t0:.1f} s", file=sys.stderr)
+    print(sweep_table(results, a.model, len(pairs), a.draws))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
