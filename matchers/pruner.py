@@ -144,6 +144,14 @@ Herz-Jesus-P8 and KITTI-2, where the floor left queries without a pose (``docs/r
 candidates")."""
 
 
+WIDE_DECISION = {"lecot": {"decision": "logit", "logit_threshold": 1.0}, "oanet": {"inlier_threshold": 2.0},
+                 "cne": {"inlier_threshold": 1.0}}
+"""How the wide-candidate presets decide: the network's logit above a cut chosen on the hard validation set
+(hard20) by the mean mAP5° of ten RANSAC draws a pair and gated on held-out KITTI-2 (``python -m
+matchers.training.cut_sweep``; model cards, ``docs/results.md``). The cut at 0 kept too many of the wide
+candidates, of which about one in five is consistent, for the estimator that follows."""
+
+
 class SideMismatchError(UserError, ValueError):
     """A weights file has another number of side-information channels than the conf's ``side`` cues need."""
 
