@@ -144,6 +144,9 @@ Herz-Jesus-P8 and KITTI-2, where the floor left queries without a pose (``docs/r
 candidates")."""
 
 
+LOGIT_CUT_KEYS = {"lecot": "logit_threshold", "oanet": "inlier_threshold", "cne": "inlier_threshold"}
+"""The conf key of each network's cut on its logit."""
+
 WIDE_DECISION = {"lecot": {"decision": "logit", "logit_threshold": 1.0}, "oanet": {"inlier_threshold": 2.0},
                  "cne": {"inlier_threshold": 1.0}}
 """How the wide-candidate presets decide: the network's logit above a cut chosen on the hard validation set

@@ -163,6 +163,24 @@ def test_a_draws_run_gives_its_rows_and_a_second_table_of_its_draws(tmp_path):
     assert "10 pairs, 3 RANSAC draws each" in draws
 
 
+def test_each_cut_sweep_table_is_kept_under_its_run(tmp_path):
+    from matchers.training.cut_sweep import sweep_table
+
+    row = {"precision": 0.5, "recall": 0.25, "kept": 12.0, "mAP5_ransac": 0.5, "mAP20_ransac": 0.6}
+    section = registry()["cuts"]
+    sweeps = [s for s in section.steps if s.argv[0] == "matchers.training.cut_sweep"]
+    assert {s.key for s in sweeps} >= {"hard20 lecot:logit", "kitti2_val_v3 oanet"}
+    for step in sweeps:
+        (tmp_path / f"{step.key}.stdout").write_text(sweep_table({1.0: row}, step.argv[2], 80, 1) + "\n")
+    text = section.render(section, tmp_path, tmp_path)
+    assert text.startswith("**hard20 lecot:logit**\n\n| lecot:logit, cut |")
+    assert "| 1 | 50.00 | 25.00 | 12.0 | 50.00 | 50.00–50.00 | 60.00 | 50.00 |" in text
+    assert text.count("80 pairs, 1 RANSAC draw each") == len(sweeps)
+    (tmp_path / f"{sweeps[0].key}.stdout").write_text("crashed\n")
+    with pytest.raises(results_tables.TableError, match="no cut_sweep table"):
+        section.render(section, tmp_path, tmp_path)
+
+
 def test_amp_lines_become_the_doc_row(tmp_path):
     (tmp_path / "amp.stdout").write_text(
         "LeCoT, N = 2000, 1 thread(s): fp32 606 ms, bf16 autocast 327 ms (1.85x)\n"

@@ -21,6 +21,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
+from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, WIDE_DECISION
+
 from . import results_tables as tables
 from ..formats.io import atomic_write_text
 
@@ -98,26 +100,39 @@ KITTI2_DUMP_V3 = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction",
 NO_POST_STEP = ("--set", "matcher.ransac=null")
 FLOOR_15 = ("--set", "matcher.min_matches=15")
 RANSAC_POST_STEP = ("--set", "matcher.ransac=opencv")
-WIDE_LOCALIZATION = (
-    ("NN-ratio", ()),
-    ("lecot without its post-step", ("--matcher", "lecot", *NO_POST_STEP)),
-    ("lecot (the default: PROSAC post-step)", ("--matcher", "lecot")),
-    ("lecot, PROSAC and at least 15 matches a pair", ("--matcher", "lecot", *FLOOR_15)),
-    ("lecot, RANSAC post-step", ("--matcher", "lecot", *RANSAC_POST_STEP)),
-    ("oanet without its post-step", ("--matcher", "oanet", *NO_POST_STEP)),
-    ("oanet (the default: PROSAC post-step)", ("--matcher", "oanet")),
-    ("oanet, PROSAC and at least 15 matches a pair", ("--matcher", "oanet", *FLOOR_15)),
-    ("oanet, RANSAC post-step", ("--matcher", "oanet", *RANSAC_POST_STEP)),
-    ("cne without its post-step", ("--matcher", "cne", *NO_POST_STEP)),
-    ("cne (the default: PROSAC post-step)", ("--matcher", "cne")),
-    ("cne, PROSAC and at least 15 matches a pair", ("--matcher", "cne", *FLOOR_15)),
-    ("cne, RANSAC post-step", ("--matcher", "cne", *RANSAC_POST_STEP)),
-    ("AdaLAM", ("--matcher", "AdaLAM")),
-)
+CUT_AT_ZERO = {"lecot": ("--set", "matcher.decision=residual_or_logit", "--set", "matcher.logit_threshold=0"),
+               "oanet": ("--set", "matcher.inlier_threshold=0"), "cne": ("--set", "matcher.inlier_threshold=null")}
+"""The wide presets' decision as it was until 2026-12-21, the network's logit cut at 0 (LeCoT's residual or logit),
+for the rows measured then."""
+
+
+def preset_cut(name: str) -> float:
+    """The logit cut of pruner ``name``'s wide preset (``matchers.pruner.WIDE_DECISION``)."""
+    return float(WIDE_DECISION[name][CUT_KEYS[name]])
+
+
+def preset_spec(name: str) -> str:
+    """The evaluator's ``--model`` entry that decides as pruner ``name``'s wide preset, e.g. ``lecot:logit@1``."""
+    decision = WIDE_DECISION[name].get("decision")
+    return f"{name}{':' + decision if decision else ''}@{preset_cut(name):g}"
+
+
+def wide_rows(name: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """Pruner ``name``'s localization rows on the wide candidates: its preset, then with the cut at 0 without the
+    post-step, with PROSAC (the preset until 2026-12-21), with PROSAC and COLMAP's 15-match floor per pair
+    (``min_matches``) and with OpenCV's RANSAC as the post-step instead."""
+    zero = ("--matcher", name, *CUT_AT_ZERO[name])
+    return ((f"{name} (the default: logit > {preset_cut(name):g}, PROSAC post-step)", ("--matcher", name)),
+            (f"{name}, cut at 0, without its post-step", (*zero, *NO_POST_STEP)),
+            (f"{name}, cut at 0, PROSAC post-step (the default until 2026-12-21)", zero),
+            (f"{name}, cut at 0, PROSAC and at least 15 matches a pair", (*zero, *FLOOR_15)),
+            (f"{name}, cut at 0, RANSAC post-step", (*zero, *RANSAC_POST_STEP)))
+
+
+WIDE_LOCALIZATION = (("NN-ratio", ()), *wide_rows("lecot"), *wide_rows("oanet"), *wide_rows("cne"),
+                     ("AdaLAM", ("--matcher", "AdaLAM")))
 """The localization rows of the wide candidates (the pruners' default presets): NN-ratio; LeCoT, OANet and CNe
-with side information on every 1-NN match up to ratio 0.95, without the presets' PROSAC post-step, with it (the
-default), with it and COLMAP's 15-match floor per pair (``min_matches``), and with OpenCV's RANSAC as the post-step
-instead; AdaLAM."""
+with side information on every 1-NN match up to ratio 0.95 (:func:`wide_rows`); AdaLAM."""
 EVAL = ("matchers.training.evaluate",)
 SEEDED = ("--threads", "1", "--seed", "0")
 
@@ -129,9 +144,12 @@ def evaluate(key: str, data: str, models: tuple[str, ...], *args: str) -> Step:
 def headroom_steps(data: str) -> tuple[Step, ...]:
     """The headroom table's rows on one dump: every pruner on both candidate kinds with RANSAC and PROSAC, the
     baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators; the
-    wide rows with RANSAC are also scored over ten RANSAC draws a pair (``--draws``)."""
+    wide rows with RANSAC are also scored over ten RANSAC draws a pair (``--draws``); on the wide candidates the
+    networks decide both with the cut at 0 and with their presets' cut (:func:`preset_spec`)."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
-    steps = [evaluate(f"{kind} {est}", data, nets, "--candidates", kind, "--oracle", "--estimator", est,
+    cuts = tuple(preset_spec(name) for name in PRUNERS)
+    steps = [evaluate(f"{kind} {est}", data, nets + (cuts if kind == "wide" else ()), "--candidates", kind,
+                      "--oracle", "--estimator", est,
                       *(("--candidate-recall", "--draws", "10") if kind == "wide" and est == "ransac" else ()))
              for kind in ("ratio-mutual", "wide") for est in ("ransac", "prosac")]
     ngransac = ("cne", "cne")
@@ -142,6 +160,19 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
         steps.append(Step(f"adalam {est}", ("matchers.training.adalam_eval", "--data", f"$RUNS/dumps/{data}",
                                             "--estimator", est)))
     return tuple(steps)
+
+
+SWEEP_CUTS = ("-1", "-0.5", "0", "0.5", "1", "1.5", "2", "3")
+SWEEPS = (("lecot:logit", SWEEP_CUTS), ("lecot:residual_or_logit", ("0", "0.5", "1", "2")), ("oanet", SWEEP_CUTS),
+          ("cne", SWEEP_CUTS))
+"""The cut sweeps of the wide presets' choice: each network's logit cut over one grid, LeCoT's union rule too."""
+
+
+def sweep_steps(data: str) -> tuple[Step, ...]:
+    """``cut_sweep`` of every network of ``SWEEPS`` on the wide candidates of one dump, ten RANSAC draws a pair."""
+    return tuple(Step(f"{Path(data).stem} {model}", ("matchers.training.cut_sweep", "--model", model, "--data",
+                                                     f"$RUNS/dumps/{data}", "--cuts", *cuts, "--draws", "10",
+                                                     "--threads", "1")) for model, cuts in SWEEPS)
 
 
 def sections() -> list[Section]:
@@ -171,7 +202,7 @@ def sections() -> list[Section]:
             for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 85, needs=("../shared/data/strecha",)),
         Section("kitti2-night-wide", "KITTI-2 with night-like queries, wide candidates", tuple(
             localize(key, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *args)
-            for key, args in WIDE_LOCALIZATION[:5]), tables.render_matcher_rows, 80,
+            for key, args in WIDE_LOCALIZATION[:6]), tables.render_matcher_rows, 95,
             needs=("../shared/data/train/kitti-2",)),
         Section("embedded-wide", "The embedded scene, wide candidates", tuple(
             localize(key, "synthetic-4096", *args) for key, args in WIDE_LOCALIZATION),
@@ -214,6 +245,9 @@ def sections() -> list[Section]:
         Section("headroom", "The headroom above NN-ratio: wide candidates, side information, estimators", (
             HARD20_DUMP, KITTI2_DUMP_V3, *headroom_steps("hard20.h5"), *headroom_steps("kitti2_val_v3.h5")),
             tables.render_evaluator_rows, 260, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
+        Section("cuts", "The wide presets' logit cut, chosen on hard20", (
+            HARD20_DUMP, KITTI2_DUMP_V3, *sweep_steps("hard20.h5"), *sweep_steps("kitti2_val_v3.h5")),
+            tables.render_sweeps, 60, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
         Section("dumps", "Bundled weights on dumps of the pipeline's features", (
             KITTI2_DUMP_V2,
             evaluate("nn", "kitti2_val_v2.h5", PRUNERS, "--candidates", "nn"),

@@ -190,6 +190,20 @@ def render_evaluator_rows(section, raw: Path, runs: Path) -> str:
     return "\n".join(out)
 
 
+def render_sweeps(section, raw: Path, runs: Path) -> str:
+    """Each ``cut_sweep`` run's printed table under the run's name, in the order of the commands."""
+    out = []
+    for step in section.steps:
+        if step.argv[0] != "matchers.training.cut_sweep":
+            continue
+        path = raw / f"{step.key}.stdout"
+        lines = path.read_text().splitlines() if path.exists() else []
+        if not any(s.startswith("| ") for s in lines):
+            raise TableError(f"{path}: no cut_sweep table in it")
+        out += [f"**{step.key}**", "", *(s for s in lines if s.strip()), ""]
+    return "\n".join(out).rstrip()
+
+
 def render_custom(section, raw: Path, runs: Path) -> str:
     """The map's statistics (``derived/reference/manifest.json``) and how many queries got a pose."""
     manifest = json.loads((raw / section.steps[0].key / "manifest.json").read_text())

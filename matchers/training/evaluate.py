@@ -34,7 +34,7 @@ import torch
 import matchers
 from matchers.candidates import stored_candidate_mask
 from matchers.protocol import GT_INLIER_THRESHOLD, RATIO_THRESHOLD
-from matchers.pruner import PAPER_PROTOCOL, WIDE_PROTOCOL, PrunerMatcher
+from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, PAPER_PROTOCOL, WIDE_PROTOCOL, PrunerMatcher
 
 from . import metrics
 from .data import CANDIDATES, candidate_mask, check_candidates, pair_quantities, read_pairs
@@ -43,10 +43,6 @@ MODELS = ("lecot", "oanet", "cne")
 CANDIDATE_CONF = {"ratio-mutual": {}, "nn": PAPER_PROTOCOL, "union": PAPER_PROTOCOL, "wide": WIDE_PROTOCOL}
 """The matcher's candidate settings for each ``--candidates``: they select the bundled weights trained on such
 candidates (the candidates themselves are the dump's, chosen by :func:`candidate_mask`)."""
-
-
-CUT_KEYS = {"lecot": "logit_threshold", "oanet": "inlier_threshold", "cne": "inlier_threshold"}
-"""The conf key of each network's cut on its logit (``NAME@CUT`` in ``--model``)."""
 
 
 def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
@@ -100,14 +96,17 @@ def predict(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch.Te
 
 def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
                    rng: np.random.Generator | None = None, decision: str = "residual",
-                   candidates: str = "nn", side=(), estimator: str = "ransac", draws: int = 1) -> list[dict]:
+                   candidates: str = "nn", side=(), estimator: str = "ransac", draws: int = 1,
+                   cut: float | None = None) -> list[dict]:
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC; ``draws`` > 1: :func:`pose_draws`) of one
     matcher (:func:`pruner`), or of a bare network (one being trained, fed the side cues ``side``), which then
-    decides as matcher ``name`` with ``decision``. The pose with "RANSAC" is ``estimator``'s
+    decides as matcher ``name`` with ``decision`` and the logit ``cut`` (its default when None). The pose with "RANSAC" is ``estimator``'s
     (:mod:`matchers.estimators`); ``prosac`` samples the kept matches in the order of the decision's confidence (of
     their ratio where the set is too small for the network)."""
     if not isinstance(model, PrunerMatcher):
         conf = {"decision": decision} if name == "lecot" else {}
+        if cut is not None:
+            conf[CUT_KEYS[name]] = cut
         model = matchers.get(name).around(model, {**conf, "side": list(side)})
     rows = []
     for p in pairs:
