@@ -343,6 +343,13 @@ def test_cut_sweep_rows_are_the_evaluators_at_each_cut(tiny_dump, capsys):
     with pytest.raises(SystemExit):
         cut_sweep.main(["--model", "lecot", "--cuts", "0", *args])
     assert "residual rule" in capsys.readouterr().err
+    assert tev.main(["--model", *args]) == 0
+    baseline = next(r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| NN-ratio(0.8) +"))
+    assert cut_sweep.main(["--model", "NN-ratio", "--no-mutual", "--cuts", "0.8", "--draws", "1", *args]) == 0
+    out = capsys.readouterr().out
+    assert "| NN-ratio, ratio threshold |" in out
+    row = next(r.split("|") for r in out.splitlines() if r.startswith("| 0.8 |"))
+    assert [baseline[2], baseline[3], baseline[5]] == [row[2], row[3], row[8]]
 
 
 def test_ratio_mutual_candidates_restrict_training_pairs(tiny_dump, tmp_path):

@@ -164,8 +164,9 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
 
 SWEEP_CUTS = ("-1", "-0.5", "0", "0.5", "1", "1.5", "2", "3")
 SWEEPS = (("lecot:logit", SWEEP_CUTS), ("lecot:residual_or_logit", ("0", "0.5", "1", "2")), ("oanet", SWEEP_CUTS),
-          ("cne", SWEEP_CUTS))
-"""The cut sweeps of the wide presets' choice: each network's logit cut over one grid, LeCoT's union rule too."""
+          ("cne", SWEEP_CUTS), ("NN-ratio", ("0.7", "0.75", "0.8", "0.85", "0.9")))
+"""The cut sweeps of the wide presets' choice: each network's logit cut over one grid, LeCoT's union rule too, and
+the reference's own knob, NN-ratio's ratio threshold (with the mutual check)."""
 
 
 def sweep_steps(data: str) -> tuple[Step, ...]:

@@ -5,7 +5,9 @@
 precision, recall, mAP5°/mAP20° with RANSAC as the mean ± sd over ``--draws`` draws a pair, draw 0 alone, and
 the matches kept per pair. Each row is what ``evaluate --model lecot:logit@CUT`` gives, without running the
 network once per cut: the network's outputs are decided again under each cut (LeCoT's ``logit_threshold``,
-OANet's and CNe's ``inlier_threshold``). A network's cut at 0 was not chosen for the RANSAC it feeds: on the wide
+OANet's and CNe's ``inlier_threshold``). ``--model NN-ratio`` sweeps the baseline's own knob the same way, the
+ratio threshold (``--cuts 0.75 0.8 0.85``, with the mutual check unless ``--no-mutual``), as the evaluator's
+NN-ratio rows score it. A network's cut at 0 was not chosen for the RANSAC it feeds: on the wide
 candidates, where one candidate in five is consistent, a stricter cut can give the estimator a cleaner set.
 """
 from __future__ import annotations
@@ -18,13 +20,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from matchers.candidates import stored_candidate_mask
 from matchers.protocol import GT_INLIER_THRESHOLD
 
 from . import metrics
 from .data import candidate_mask, pair_quantities
-from .evaluate import CUT_KEYS, _load_pairs, _row, parse_model_spec, pruner
+from .evaluate import CUT_KEYS, _load_pairs, _row, evaluate_baseline, parse_model_spec, pruner
 
 SWEEP_CANDIDATES = ("nn", "wide", "ratio-mutual")
+NN_RATIO = "NN-ratio"
 
 
 def sweep(matcher, name: str, pairs: list[dict], cuts, candidates: str = "wide", draws: int = 10) -> dict:
@@ -56,9 +60,21 @@ def sweep(matcher, name: str, pairs: list[dict], cuts, candidates: str = "wide",
     return {cut: {**metrics.summarize(rows[cut]), "kept": float(np.mean(kept[cut]))} for cut in cuts}
 
 
-def sweep_table(results: dict, spec: str, num_pairs: int, draws: int) -> str:
-    """Markdown table of :func:`sweep`: one row per cut."""
-    lines = [f"| {spec}, cut | precision | recall | matches kept per pair | mAP5° RANSAC, mean ± sd | range | "
+def sweep_ratio(pairs: list[dict], ratios, mutual: bool = True, draws: int = 10) -> dict:
+    """{ratio threshold: evaluator summary plus ``kept``} of NN-ratio (with the mutual check if ``mutual``) + RANSAC,
+    the rows of :func:`matchers.training.evaluate.evaluate_baseline`."""
+    out = {}
+    for ratio in ratios:
+        rows = evaluate_baseline(pairs, ratio=ratio, mutual=mutual, draws=draws)
+        kept = [float(stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), ratio, mutual).sum())
+                for p in pairs]
+        out[ratio] = {**metrics.summarize(rows), "kept": float(np.mean(kept))}
+    return out
+
+
+def sweep_table(results: dict, spec: str, num_pairs: int, draws: int, knob: str = "cut") -> str:
+    """Markdown table of :func:`sweep` or :func:`sweep_ratio`: one row per value of the ``knob``."""
+    lines = [f"| {spec}, {knob} | precision | recall | matches kept per pair | mAP5° RANSAC, mean ± sd | range | "
              "mAP20° RANSAC, mean | mAP5° RANSAC, draw 0 |", "|---" * 8 + "|"]
     for cut, s in results.items():
         m5 = 100 * np.asarray(s.get("mAP5_ransac_draws", [s["mAP5_ransac"]]))
@@ -75,7 +91,9 @@ def sweep_table(results: dict, spec: str, num_pairs: int, draws: int) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--model", required=True, help="lecot:logit, lecot:residual_or_logit, oanet or cne")
+    p.add_argument("--model", required=True,
+                   help="lecot:logit, lecot:residual_or_logit, oanet, cne, or NN-ratio (its ratio threshold swept)")
+    p.add_argument("--no-mutual", action="store_true", help="NN-ratio without the mutual check")
     p.add_argument("--weights", default=None, help="a weights file (default: the bundled one for --candidates)")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--candidates", choices=SWEEP_CANDIDATES, default="wide")
@@ -84,6 +102,18 @@ def main(argv=None) -> int:
     p.add_argument("--max-pairs", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     a = p.parse_args(argv)
+    if a.draws < 1:
+        p.error(f"--draws {a.draws}: a whole number >= 1")
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    if a.model == NN_RATIO:
+        pairs = _load_pairs(a.data, a.max_pairs, "nn" if a.no_mutual else "ratio-mutual")
+        spec = NN_RATIO + ("" if a.no_mutual else ", mutual")
+        print(sweep_table(sweep_ratio(pairs, a.cuts, not a.no_mutual, a.draws), spec, len(pairs), a.draws,
+                          "ratio threshold"))
+        return 0
+    if a.no_mutual:
+        p.error("--no-mutual: only with --model NN-ratio")
     try:
         name, decision, cut = parse_model_spec(a.model)
     except ValueError as e:
@@ -91,13 +121,9 @@ def main(argv=None) -> int:
     if cut is not None:
         p.error(f"--model {a.model}: give the cuts with --cuts, not '@'")
     if name not in CUT_KEYS:
-        p.error(f"--model {a.model}: one of {', '.join(CUT_KEYS)}")
+        p.error(f"--model {a.model}: one of {', '.join(CUT_KEYS)} or {NN_RATIO}")
     if name == "lecot" and decision == "residual":
         p.error("--model lecot: the paper's residual rule has no logit cut; sweep lecot:logit or lecot:residual_or_logit")
-    if a.draws < 1:
-        p.error(f"--draws {a.draws}: a whole number >= 1")
-    if a.threads:
-        torch.set_num_threads(a.threads)
     pairs = _load_pairs(a.data, a.max_pairs, a.candidates)
     matcher = pruner(name, a.weights, a.candidates, decision)
     t0 = time.time()
