@@ -38,7 +38,7 @@ def test_pruner_presets_are_wide_ratio_and_paper_protocols(name):
     assert default["ratio_threshold"] == 0.8 and default["do_mutual_check"] and default["small_input"] == "nn"
     assert config.load(None, [], matcher=f"{name}-ratio")["matcher"] == default
     cut = {"lecot": {"decision": "logit", "logit_threshold": 1.0}, "oanet": {"inlier_threshold": 2.0},
-           "cne": {"inlier_threshold": 1.0}}[name]
+           "cne": {}}[name]
     wide = {**default, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0, **cut}
     assert config.load(None, [], matcher=name)["matcher"] == wide
     assert config.load(None, [], matcher=f"{name}-wide")["matcher"] == wide
@@ -143,7 +143,7 @@ MATCHER = {
     "sift_lecot_paper.yaml": ("lecot-paper", {"name": "lecot", **PAPER, "decision": "residual",
                                               "inlier_threshold": 1e-4}),
     "sift_oanet.yaml": ("oanet", {"name": "oanet", **WIDE, "inlier_threshold": 2.0}),
-    "sift_cne.yaml": ("cne", {"name": "cne", **WIDE, "inlier_threshold": 1.0}),
+    "sift_cne.yaml": ("cne", {"name": "cne", **WIDE, "inlier_threshold": None}),
 }
 """Each Aachen config's matcher section as it was written before, and the preset it equals."""
 

@@ -8,6 +8,6 @@ matcher:
   ratio_threshold: 0.95
   do_mutual_check: false
   small_input: nn
-  inlier_threshold: 1.0   # logit > 1 (chosen on hard20, matchers.pruner.WIDE_DECISION)
+  inlier_threshold: null  # the weights' own rule: logit > 0 for CNe's weights
   ransac: prosac
   min_matches: 0

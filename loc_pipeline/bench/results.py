@@ -101,28 +101,37 @@ NO_POST_STEP = ("--set", "matcher.ransac=null")
 FLOOR_15 = ("--set", "matcher.min_matches=15")
 RANSAC_POST_STEP = ("--set", "matcher.ransac=opencv")
 CUT_AT_ZERO = {"lecot": ("--set", "matcher.decision=residual_or_logit", "--set", "matcher.logit_threshold=0"),
-               "oanet": ("--set", "matcher.inlier_threshold=0"), "cne": ("--set", "matcher.inlier_threshold=null")}
+               "oanet": ("--set", "matcher.inlier_threshold=0")}
 """The wide presets' decision as it was until 2026-12-21, the network's logit cut at 0 (LeCoT's residual or logit),
 for the rows measured then."""
 
 
-def preset_cut(name: str) -> float:
-    """The logit cut of pruner ``name``'s wide preset (``matchers.pruner.WIDE_DECISION``)."""
-    return float(WIDE_DECISION[name][CUT_KEYS[name]])
+def preset_cut(name: str) -> float | None:
+    """The logit cut of pruner ``name``'s wide preset (``matchers.pruner.WIDE_DECISION``); None for its own rule."""
+    cut = WIDE_DECISION[name].get(CUT_KEYS[name])
+    return None if cut is None else float(cut)
 
 
 def preset_spec(name: str) -> str:
     """The evaluator's ``--model`` entry that decides as pruner ``name``'s wide preset, e.g. ``lecot:logit@1``."""
     decision = WIDE_DECISION[name].get("decision")
-    return f"{name}{':' + decision if decision else ''}@{preset_cut(name):g}"
+    cut = preset_cut(name)
+    return f"{name}{':' + decision if decision else ''}{'' if cut is None else f'@{cut:g}'}"
 
 
 def wide_rows(name: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
-    """Pruner ``name``'s localization rows on the wide candidates: its preset, then with the cut at 0 without the
-    post-step, with PROSAC (the preset until 2026-12-21), with PROSAC and COLMAP's 15-match floor per pair
-    (``min_matches``) and with OpenCV's RANSAC as the post-step instead."""
+    """Pruner ``name``'s localization rows on the wide candidates: without the post-step, with PROSAC, with PROSAC and
+    COLMAP's 15-match floor per pair (``min_matches``) and with OpenCV's RANSAC as the post-step instead; for a
+    preset with a logit cut, its own row first and those four with the cut at 0 (the preset until 2026-12-21)."""
+    cut = preset_cut(name)
+    if cut is None:
+        plain = ("--matcher", name)
+        return ((f"{name} without its post-step", (*plain, *NO_POST_STEP)),
+                (f"{name} (the default: PROSAC post-step)", plain),
+                (f"{name}, PROSAC and at least 15 matches a pair", (*plain, *FLOOR_15)),
+                (f"{name}, RANSAC post-step", (*plain, *RANSAC_POST_STEP)))
     zero = ("--matcher", name, *CUT_AT_ZERO[name])
-    return ((f"{name} (the default: logit > {preset_cut(name):g}, PROSAC post-step)", ("--matcher", name)),
+    return ((f"{name} (the default: logit > {cut:g}, PROSAC post-step)", ("--matcher", name)),
             (f"{name}, cut at 0, without its post-step", (*zero, *NO_POST_STEP)),
             (f"{name}, cut at 0, PROSAC post-step (the default until 2026-12-21)", zero),
             (f"{name}, cut at 0, PROSAC and at least 15 matches a pair", (*zero, *FLOOR_15)),
@@ -147,7 +156,7 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
     wide rows with RANSAC are also scored over ten RANSAC draws a pair (``--draws``); on the wide candidates the
     networks decide both with the cut at 0 and with their presets' cut (:func:`preset_spec`)."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
-    cuts = tuple(preset_spec(name) for name in PRUNERS)
+    cuts = tuple(preset_spec(name) for name in PRUNERS if preset_cut(name) is not None)
     steps = [evaluate(f"{kind} {est}", data, nets + (cuts if kind == "wide" else ()), "--candidates", kind,
                       "--oracle", "--estimator", est,
                       *(("--candidate-recall", "--draws", "10") if kind == "wide" and est == "ransac" else ()))

@@ -49,8 +49,8 @@ or wide candidates they give the network."""
 
 def val_cut(name: str, candidates: str) -> float | None:
     """The logit cut of validation: the wide preset's (``matchers.pruner.WIDE_DECISION``) on the wide candidates,
-    the network's default (0) on the others."""
-    return WIDE_DECISION[name][LOGIT_CUT_KEYS[name]] if candidates == "wide" else None
+    None (the network's own rule) where the preset sets none and on the other candidates."""
+    return WIDE_DECISION[name].get(LOGIT_CUT_KEYS[name]) if candidates == "wide" else None
 RESUME_MUST_MATCH = ("model", "candidates", "min_corr", "side")
 """Arguments that decide which pairs a run trains on: ``--resume`` refuses a checkpoint made with other values."""
 
