@@ -23,8 +23,12 @@ with generator state 1, 2, …; the first attempt stays ``cv2.RANSAC``, so a pai
 
 Being deterministic, one estimate per pair is one draw of a random process: a pair near the edge of success
 succeeds or fails by its sample sequence, and any change of its input (another set of kept matches) draws anew.
-``draw`` k ≥ 1 of ``ransac`` is the same plain RANSAC in USAC with generator states of its own (k·``RETRIES`` + the
+``draw`` k ≥ 1 of ``ransac`` is the same plain RANSAC in USAC with generator states of their own (k·``RETRIES`` + the
 attempt), so the relative-pose evaluator can average a pair over several draws; draw 0 is the estimate above.
+``draw`` k ≥ 1 of ``prosac`` is ``cv2.USAC_PROSAC`` spelled out as ``UsacParams`` (PROSAC sampler, MSAC score,
+inner local optimization of 20 iterations on samples of 12, no polisher: with generator state 0 these give
+``cv2.USAC_PROSAC``'s E and mask bit for bit, checked on 358 candidate sets of hard20 and KITTI-2) with the
+generator states of ``ransac``'s draws.
 """
 from __future__ import annotations
 
@@ -42,6 +46,8 @@ MAX_ITERS = 1000
 PROB = 0.999
 RETRIES = 5
 """Attempts of an OpenCV estimate that raises before it counts as no fit (module docstring)."""
+DRAW_METHODS = ("ransac", "prosac")
+"""The methods with draws (``fit_essential``'s ``draw``)."""
 
 
 def check_method(method: str, key: str = "estimator") -> str:
@@ -59,10 +65,10 @@ def fit_essential(x0: np.ndarray, x1: np.ndarray, method: str = "ransac", thresh
     pycolmap's one. ``confidence`` (N,), larger = better, orders the points for ``prosac`` (given order without
     it). An OpenCV call that raises (OpenCV 5.1 on a degenerate minimal sample) is tried up to ``retries`` times;
     ``ransac``'s retries are USAC's plain RANSAC with a new generator state each, and so is every attempt of its
-    ``draw`` k ≥ 1 (module docstring; only ``ransac`` has draws)."""
+    ``draw`` k ≥ 1; ``prosac``'s draw k ≥ 1 is its own parameters with such states (module docstring)."""
     method = check_method(method)
-    if draw and method != "ransac":
-        raise ValueError(f"draw {draw}: only 'ransac' has draws, not {method!r}")
+    if draw and method not in DRAW_METHODS:
+        raise ValueError(f"draw {draw}: only {', '.join(DRAW_METHODS)} have draws, not {method!r}")
     none = (None, np.zeros(len(x0), bool))
     if len(x0) < 5:
         return none
@@ -75,11 +81,11 @@ def fit_essential(x0: np.ndarray, x1: np.ndarray, method: str = "ransac", thresh
     E = mask = None
     for attempt in range(max(1, retries)):
         try:
-            if method == "ransac" and (attempt or draw):
+            state = draw * max(1, retries) + attempt
+            if (method == "ransac" and (attempt or draw)) or (method == "prosac" and draw):
                 K, dist = np.eye(3), np.zeros((1, 5))
-                state = draw * max(1, retries) + attempt
-                E, mask = cv2.findEssentialMat(x0, x1, K, K, dist, dist,
-                                               params=uniform_ransac_params(threshold, prob, state))
+                params = (uniform_ransac_params if method == "ransac" else prosac_params)(threshold, prob, state)
+                E, mask = cv2.findEssentialMat(x0, x1, K, K, dist, dist, params=params)
             else:
                 E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=OPENCV_FLAGS[method], prob=prob,
                                                threshold=threshold, maxIters=MAX_ITERS)
@@ -100,6 +106,18 @@ def uniform_ransac_params(threshold: float, prob: float, state: int) -> "cv2.Usa
     params = cv2.UsacParams()
     params.threshold, params.confidence, params.maxIterations = threshold, prob, MAX_ITERS
     params.sampler, params.score, params.loMethod = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_RANSAC, cv2.LOCAL_OPTIM_NULL
+    params.final_polisher = cv2.NONE_POLISHER
+    params.randomGeneratorState = int(state)
+    return params
+
+
+def prosac_params(threshold: float, prob: float, state: int) -> "cv2.UsacParams":
+    """USAC's parameters of ``cv2.USAC_PROSAC`` (module docstring) with generator state ``state``: ``prosac``'s
+    draws."""
+    params = cv2.UsacParams()
+    params.threshold, params.confidence, params.maxIterations = threshold, prob, MAX_ITERS
+    params.sampler, params.score, params.loMethod = cv2.SAMPLING_PROSAC, cv2.SCORE_METHOD_MSAC, cv2.LOCAL_OPTIM_INNER_LO
+    params.loIterations, params.loSampleSize = 20, 12
     params.final_polisher = cv2.NONE_POLISHER
     params.randomGeneratorState = int(state)
     return params

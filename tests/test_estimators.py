@@ -212,16 +212,31 @@ def test_evaluator_oracle_headroom_and_candidate_recall(small_dump, capsys):
     assert recall["wide"] >= recall["ratio-mutual"] and recall["ratio-mutual"] < 100.0
 
 
-def test_ransac_draws_are_reproducible_fits_and_only_for_ransac():
-    """Draw k >= 1 of 'ransac' is USAC's plain RANSAC with states of its own: the same draw gives the same fit, and
-    the draws recover the planted inliers; other methods have no draws."""
+@pytest.mark.parametrize("method", estimators.DRAW_METHODS)
+def test_draws_are_reproducible_fits_and_only_for_ransac_and_prosac(method):
+    """Draw k >= 1 of 'ransac' is USAC's plain RANSAC with states of its own, of 'prosac' USAC's PROSAC: the same
+    draw gives the same fit, and the draws recover the planted inliers; other methods have no draws."""
     x0, x1, _, _, inlier = planted(seed=3)
-    fits = {k: estimators.fit_essential(x0, x1, "ransac", draw=k)[1] for k in (1, 2)}
-    assert np.array_equal(fits[1], estimators.fit_essential(x0, x1, "ransac", draw=1)[1])
+    order = np.random.default_rng(0).random(len(x0)) + inlier
+    fits = {k: estimators.fit_essential(x0, x1, method, confidence=order, draw=k)[1] for k in (1, 2)}
+    assert np.array_equal(fits[1], estimators.fit_essential(x0, x1, method, confidence=order, draw=1)[1])
     for keep in fits.values():
         assert keep[inlier].mean() >= 0.9 and keep[~inlier].mean() <= 0.05
-    with pytest.raises(ValueError, match="only 'ransac' has draws"):
-        estimators.fit_essential(x0, x1, "prosac", draw=1)
+    with pytest.raises(ValueError, match="have draws"):
+        estimators.fit_essential(x0, x1, "magsac", draw=1)
+
+
+def test_prosac_spelled_out_is_opencvs_prosac():
+    """State 0 of ``prosac_params`` gives ``cv2.USAC_PROSAC``'s E and mask (the parameters of its draws)."""
+    for seed in (3, 4, 5):
+        x0, x1, _, _, inlier = planted(seed=seed)
+        order = np.argsort(-(np.random.default_rng(seed).random(len(x0)) + inlier), kind="stable")
+        a, b = np.ascontiguousarray(x0[order]), np.ascontiguousarray(x1[order])
+        E0, m0 = cv2.findEssentialMat(a, b, np.eye(3), method=cv2.USAC_PROSAC, prob=estimators.PROB,
+                                      threshold=1e-3, maxIters=estimators.MAX_ITERS)
+        K, d = np.eye(3), np.zeros((1, 5))
+        E, m = cv2.findEssentialMat(a, b, K, K, d, d, params=estimators.prosac_params(1e-3, estimators.PROB, 0))
+        assert np.array_equal(E, E0) and np.array_equal(m, m0)
 
 
 def test_evaluator_draws_table_averages_draw_zero_and_the_others(small_dump, capsys):
@@ -240,4 +255,11 @@ def test_evaluator_draws_table_averages_draw_zero_and_the_others(small_dump, cap
     assert line.split("|")[2].strip().startswith(f"{100 * np.mean(per_draw):.2f} ± ")
     assert line.split("|")[-2].strip() == "0.0"
     with pytest.raises(SystemExit):
-        tev.main(args + ["--draws", "3", "--estimator", "prosac"])
+        tev.main(args + ["--draws", "3", "--estimator", "magsac"])
+    assert tev.main(args + ["--draws", "3", "--estimator", "prosac"]) == 0
+    out = capsys.readouterr().out
+    assert "| method | mAP5° PROSAC, mean ± sd |" in out and "3 PROSAC draws each" in out
+    rows = tev.evaluate_baseline(pairs, ratio=0.8, mutual=True, estimator="prosac", draws=3)
+    first_prosac = 100 * metrics.summarize(rows)["mAP5_ransac_draws"][0]
+    line = next(x for x in out.splitlines() if x.startswith("| NN-ratio(0.8, mutual) + PROSAC |"))
+    assert float(line.split("|")[5]) == pytest.approx(first_prosac, abs=0.01)

@@ -161,6 +161,13 @@ def test_a_draws_run_gives_its_rows_and_a_second_table_of_its_draws(tmp_path):
     assert draws.startswith(" range | mAP20° RANSAC, mean ± sd | headroom closed (mean) |\n|---|---|---|---|---|\n")
     assert "| lecot | 60.00 ± 10.00 | 50.00–70.00 | 70.00 ± 10.00 | — |" in draws
     assert "10 pairs, 3 RANSAC draws each" in draws
+    (tmp_path / "prosac.stdout").write_text(markdown_table([("oanet", one)], 10, "prosac") + "\n\n"
+                                            + draws_table([("oanet", one)], 10, "prosac") + "\n")
+    prosac_step = results.Step("prosac", (*steps[-1].argv, "--estimator", "prosac", "--draws", "3"))
+    section = results.Section("x", "X", (*steps[:-1], draws_step, prosac_step), results_tables.render_evaluator_rows, 1)
+    ransac_draws, prosac_draws = section.render(section, tmp_path, tmp_path).split("| method | mAP5° PROSAC, mean")
+    assert "| oanet |" not in ransac_draws.split(results_tables.DRAWS_HEAD)[1]
+    assert "| oanet | 60.00 ± 10.00 |" in prosac_draws and "3 PROSAC draws each" in prosac_draws
 
 
 def test_each_cut_sweep_table_is_kept_under_its_run(tmp_path):

@@ -153,13 +153,14 @@ def evaluate(key: str, data: str, models: tuple[str, ...], *args: str) -> Step:
 def headroom_steps(data: str) -> tuple[Step, ...]:
     """The headroom table's rows on one dump: every pruner on both candidate kinds with RANSAC and PROSAC, the
     baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators; the
-    wide rows with RANSAC are also scored over ten RANSAC draws a pair (``--draws``); on the wide candidates the
+    wide rows are also scored over ten draws a pair of either estimator (``--draws``); on the wide candidates the
     networks decide both with the cut at 0 and with their presets' cut (:func:`preset_spec`)."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
     cuts = tuple(preset_spec(name) for name in PRUNERS if preset_cut(name) is not None)
     steps = [evaluate(f"{kind} {est}", data, nets + (cuts if kind == "wide" else ()), "--candidates", kind,
                       "--oracle", "--estimator", est,
-                      *(("--candidate-recall", "--draws", "10") if kind == "wide" and est == "ransac" else ()))
+                      *(("--candidate-recall",) if kind == "wide" and est == "ransac" else ()),
+                      *(("--draws", "10") if kind == "wide" else ()))
              for kind in ("ratio-mutual", "wide") for est in ("ransac", "prosac")]
     ngransac = ("cne", "cne")
     weights = ("--weights", "ngransac-rs-r1.00", "ngransac-rs-r0.80")

@@ -145,6 +145,8 @@ def render_pooled_rows(section, raw: Path, runs: Path) -> str:
 
 DRAWS_HEAD = "| method | mAP5° RANSAC, mean ± sd |"
 """How the evaluator's table of RANSAC draws (``--draws``) begins."""
+DRAWS_HEAD_RE = re.compile(r"^\| method \| mAP5° \w+, mean ± sd \|")
+"""How the evaluator's table of draws (``--draws``) begins, whichever its estimator."""
 
 
 def evaluator_rows(path: Path) -> tuple[list[str], str]:
@@ -152,7 +154,7 @@ def evaluator_rows(path: Path) -> tuple[list[str], str]:
     if not path.exists():
         raise TableError(f"{path}: missing (the evaluator's printed table)")
     lines = path.read_text().splitlines()
-    end = next((i for i, s in enumerate(lines) if s.endswith("pairs; values in %.")), None)
+    end = next((i for i, s in enumerate(lines) if re.match(r"^\d+ pairs; values in %\.", s)), None)
     rows = [s for s in lines[:end] if s.startswith("| ") and not s.startswith("| method |")]
     if not rows or end is None:
         raise TableError(f"{path}: no evaluator table in it")
@@ -160,20 +162,20 @@ def evaluator_rows(path: Path) -> tuple[list[str], str]:
 
 
 def draws_rows(path: Path) -> tuple[list[str], list[str], str]:
-    """The header lines, rows and footer of one evaluator run's table of RANSAC draws (``--draws``), as printed."""
+    """The header lines, rows and footer of one evaluator run's table of draws (``--draws``), as printed."""
     lines = path.read_text().splitlines() if path.exists() else []
-    start = next((i for i, s in enumerate(lines) if s.startswith(DRAWS_HEAD)), None)
+    start = next((i for i, s in enumerate(lines) if DRAWS_HEAD_RE.match(s)), None)
     if start is None:
-        raise TableError(f"{path}: no table of RANSAC draws in it")
-    end = next(i for i in range(start, len(lines)) if "RANSAC draws each" in lines[i])
+        raise TableError(f"{path}: no table of draws in it")
+    end = next(i for i in range(start, len(lines)) if " draws each (" in lines[i])
     rows = [s for s in lines[start + 2:end] if s.startswith("| ")]
     return lines[start:start + 2], rows, lines[end]
 
 
 def render_evaluator_rows(section, raw: Path, runs: Path) -> str:
     """Every evaluator run's rows in one table, in the order of the commands; the rows of the runs with
-    ``--draws`` also in a second table of their draws."""
-    rows, footer, draws, draws_head, draws_footer = [], "", [], [], ""
+    ``--draws`` also in a table of their draws, one per estimator."""
+    rows, footer, draws = [], "", {}
     for step in section.steps:
         if step.argv[0] != "matchers.training.evaluate":
             continue
@@ -181,12 +183,13 @@ def render_evaluator_rows(section, raw: Path, runs: Path) -> str:
         rows += got
         if "--draws" in step.argv:
             draws_head, got, draws_footer = draws_rows(raw / f"{step.key}.stdout")
-            draws += got
+            kept, _ = draws.setdefault(tuple(draws_head), ([], draws_footer))
+            kept += got
     head = ("| method | precision | recall | F-score | mAP5° RANSAC | mAP20° RANSAC | mAP5° no RANSAC | "
             "mAP20° no RANSAC |\n|---|---|---|---|---|---|---|---|")
     out = [head, *rows, "", footer]
-    if draws:
-        out += ["", *draws_head, *draws, "", draws_footer]
+    for draws_head, (got, draws_footer) in draws.items():
+        out += ["", *draws_head, *got, "", draws_footer]
     return "\n".join(out)
 
 

@@ -16,8 +16,8 @@ whatever they decide (measured, not a matcher option: ``docs/results.md``). ``--
 fits the poses with OpenCV USAC instead of RANSAC (:mod:`matchers.estimators`); ``--oracle`` adds the estimator on
 the GT-consistent 1-NN matches and each method's share of the headroom above NN-ratio (0.8, mutual) that it
 closes; ``--candidate-recall`` prints how many of the GT-consistent 1-NN matches each kind of candidates holds.
-``--draws K`` scores each pair K times with RANSAC (generator states of their own) and adds mAP as mean ± sd over
-the draws: one estimate per pair is one draw, and a pair near the edge of success flips with any change of its
+``--draws K`` scores each pair K times with RANSAC or PROSAC (generator states of their own) and adds mAP as mean ±
+sd over the draws: one estimate per pair is one draw, and a pair near the edge of success flips with any change of its
 input.
 """
 from __future__ import annotations
@@ -33,6 +33,7 @@ import torch
 
 import matchers
 from matchers.candidates import stored_candidate_mask
+from matchers.estimators import DRAW_METHODS
 from matchers.protocol import GT_INLIER_THRESHOLD, RATIO_THRESHOLD
 from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, PAPER_PROTOCOL, WIDE_PROTOCOL, PrunerMatcher
 
@@ -147,14 +148,17 @@ def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool, estimat
                                         confidence=pr["confidence"])
         row.update(err_q_ransac=eq, err_t_ransac=et)
         if draws > 1:
-            row["ransac_draws"] = pose_draws(xs, dR, dt, pr["mask"], draws)
+            row["ransac_draws"] = pose_draws(xs, dR, dt, pr["mask"], draws, estimator, pr["confidence"])
     return row
 
 
-def pose_draws(xs: np.ndarray, dR, dt, mask: np.ndarray, draws: int) -> list[tuple[float, float]]:
-    """(err_q, err_t) of RANSAC's draws 1 … ``draws`` − 1 on the masked correspondences (``xs`` (N, 4)): the same
-    pair scored again with generator states of their own (:mod:`matchers.estimators`); draw 0 is the row's own."""
-    return [metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=mask, draw=k) for k in range(1, draws)]
+def pose_draws(xs: np.ndarray, dR, dt, mask: np.ndarray, draws: int, estimator: str = "ransac",
+               confidence: np.ndarray | None = None) -> list[tuple[float, float]]:
+    """(err_q, err_t) of ``estimator``'s draws 1 … ``draws`` − 1 on the masked correspondences (``xs`` (N, 4); PROSAC
+    in the order of ``confidence``): the same pair scored again with generator states of their own
+    (:mod:`matchers.estimators`); draw 0 is the row's own."""
+    return [metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=mask, method=estimator, confidence=confidence,
+                                   draw=k) for k in range(1, draws)]
 
 
 def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: bool = False,
@@ -171,7 +175,8 @@ def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: boo
             mask = stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), ratio, mutual)
         prec, rec = metrics.precision_recall(mask, ys)
         eq, et = _pose(p, mask, estimator)
-        rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et, **_draws(p, mask, draws)})
+        rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et,
+                     **_draws(p, mask, draws, estimator)})
     return rows
 
 
@@ -182,7 +187,7 @@ def evaluate_oracle(pairs: list[dict], estimator: str = "ransac", draws: int = 1
     for p in pairs:
         mask = p["ys"].reshape(-1) < GT_INLIER_THRESHOLD
         eq, et = _pose(p, mask, estimator)
-        rows.append({"err_q_ransac": eq, "err_t_ransac": et, **_draws(p, mask, draws)})
+        rows.append({"err_q_ransac": eq, "err_t_ransac": et, **_draws(p, mask, draws, estimator)})
     return rows
 
 
@@ -193,12 +198,13 @@ def _pose(p: dict, mask: np.ndarray, estimator: str) -> tuple[float, float]:
                                   method=estimator, confidence=-p["ratios"].reshape(-1))
 
 
-def _draws(p: dict, mask: np.ndarray, draws: int) -> dict:
-    """A baseline's or the oracle's ``ransac_draws`` on a pair's masked 1-NN matches; nothing for one draw."""
+def _draws(p: dict, mask: np.ndarray, draws: int, estimator: str = "ransac") -> dict:
+    """A baseline's or the oracle's ``ransac_draws`` (the estimator's, PROSAC by ascending ratio) on a pair's masked
+    1-NN matches; nothing for one draw."""
     if draws <= 1:
         return {}
     return {"ransac_draws": pose_draws(p["xs"].reshape(-1, 4), p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask,
-                                       draws)}
+                                       draws, estimator, -p["ratios"].reshape(-1))}
 
 
 RECALL_KINDS = ("nn", "wide", "ratio-mutual")
@@ -270,24 +276,27 @@ def markdown_table(results: list[tuple[str, dict]], num_pairs: int, estimator: s
     return "\n".join(lines)
 
 
-def draws_table(results: list[tuple[str, dict]], num_pairs: int) -> str:
-    """Markdown table of the RANSAC draws (``--draws``): mAP5° and mAP20° as mean ± sd over the draws, mAP5°'s
-    range, and the headroom closed by the means where the oracle and NN-ratio(0.8, mutual) rows are there."""
+def draws_table(results: list[tuple[str, dict]], num_pairs: int, estimator: str = "ransac") -> str:
+    """Markdown table of the ``estimator``'s draws (``--draws``): mAP5° and mAP20° as mean ± sd over the draws,
+    mAP5°'s range, and the headroom closed by the means where the oracle and NN-ratio(0.8, mutual) rows are
+    there."""
     rows = [(name, s) for name, s in results if "mAP5_ransac_draws" in s]
     if not rows:
         return ""
     means = [(name, {"mAP5_ransac": float(np.mean(s["mAP5_ransac_draws"]))}) for name, s in rows]
-    headroom = headroom_closed(means)
+    headroom = headroom_closed(means, estimator)
     k = len(rows[0][1]["mAP5_ransac_draws"])
-    lines = ["| method | mAP5° RANSAC, mean ± sd | range | mAP20° RANSAC, mean ± sd | headroom closed (mean) |",
+    est = ESTIMATOR_LABELS[estimator]
+    lines = [f"| method | mAP5° {est}, mean ± sd | range | mAP20° {est}, mean ± sd | headroom closed (mean) |",
              "|---|---|---|---|---|"]
     for name, s in rows:
         m5, m20 = 100 * np.asarray(s["mAP5_ransac_draws"]), 100 * np.asarray(s["mAP20_ransac_draws"])
         closed = f"{100 * headroom[name]:.1f}" if name in headroom else "—"
         lines.append(f"| {name} | {m5.mean():.2f} ± {m5.std(ddof=1):.2f} | {m5.min():.2f}–{m5.max():.2f} | "
                      f"{m20.mean():.2f} ± {m20.std(ddof=1):.2f} | {closed} |")
-    lines.append(f"\n{num_pairs} pairs, {k} RANSAC draws each (draw 0: the table above; draws 1–{k - 1}: USAC's "
-                 "plain RANSAC with generator states of their own, matchers.estimators); values in %.")
+    how = "plain RANSAC" if estimator == "ransac" else est
+    lines.append(f"\n{num_pairs} pairs, {k} {est} draws each (draw 0: the table above; draws 1–{k - 1}: USAC's "
+                 f"{how} with generator states of their own, matchers.estimators); values in %.")
     return "\n".join(lines)
 
 
@@ -329,8 +338,9 @@ def main(argv=None) -> int:
                    help=f"add the row '{ORACLE}' (the estimator on the 1-NN matches with ys < "
                         f"{GT_INLIER_THRESHOLD:g}) and the column 'headroom closed'")
     p.add_argument("--draws", type=int, default=1,
-                   help="score each pair's pose K times with RANSAC (draw 0 as without it, then USAC's plain RANSAC "
-                        "with generator states of their own) and add a table of mAP as mean ± sd over the draws")
+                   help="score each pair's pose K times with RANSAC or PROSAC (draw 0 as without it, then USAC's "
+                        "same estimator with generator states of their own) and add a table of mAP as mean ± sd "
+                        "over the draws")
     p.add_argument("--candidate-recall", action="store_true",
                    help="also print the share of the GT-consistent 1-NN matches each kind of candidates contains")
     a = p.parse_args(argv)
@@ -341,8 +351,8 @@ def main(argv=None) -> int:
             parse_model_spec(spec)
         except ValueError as e:
             p.error(str(e))
-    if a.draws < 1 or (a.draws > 1 and (a.estimator != "ransac" or a.no_ransac)):
-        p.error(f"--draws {a.draws}: a whole number >= 1, above 1 only with --estimator ransac")
+    if a.draws < 1 or (a.draws > 1 and (a.estimator not in DRAW_METHODS or a.no_ransac)):
+        p.error(f"--draws {a.draws}: a whole number >= 1, above 1 only with --estimator {' or '.join(DRAW_METHODS)}")
     jobs = [(name, a.weights[i] if a.weights else None) for i, name in enumerate(a.model)]
     if not a.no_baselines:
         jobs += [(baseline, None) for baseline in BASELINES]
@@ -362,7 +372,7 @@ def main(argv=None) -> int:
     headroom = headroom_closed(results, a.estimator) if a.oracle else None
     print(markdown_table(results, len(pairs), a.estimator, headroom))
     if a.draws > 1:
-        print("\n" + draws_table(results, len(pairs)))
+        print("\n" + draws_table(results, len(pairs), a.estimator))
     if a.candidate_recall:
         print("\n" + recall_table(candidate_recall(pairs), len(pairs)))
     return 0
