@@ -350,6 +350,13 @@ def test_cut_sweep_rows_are_the_evaluators_at_each_cut(tiny_dump, capsys):
     assert "| NN-ratio, ratio threshold |" in out
     row = next(r.split("|") for r in out.splitlines() if r.startswith("| 0.8 |"))
     assert [baseline[2], baseline[3], baseline[5]] == [row[2], row[3], row[8]]
+    assert tev.main(["--model", "lecot:logit@0.5", "--no-baselines", "--estimator", "prosac", *args]) == 0
+    prosac = next(r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| lecot"))
+    assert cut_sweep.main(["--model", "lecot:logit", "--cuts", "0.5", "--draws", "1", "--candidates", "nn",
+                           "--estimator", "prosac", *args]) == 0
+    out = capsys.readouterr().out
+    assert "mAP5° PROSAC, mean ± sd" in out
+    assert prosac[5] == next(r.split("|") for r in out.splitlines() if r.startswith("| 0.5 |"))[8]
 
 
 def test_ratio_mutual_candidates_restrict_training_pairs(tiny_dump, tmp_path):

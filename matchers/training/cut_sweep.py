@@ -2,7 +2,8 @@
 
 ``python -m matchers.training.cut_sweep --model lecot:logit --data hard20.h5 --candidates wide --cuts 0 0.5 1 2
 --draws 10`` prints one row per cut with the relative-pose evaluator's numbers (``matchers.training.evaluate``):
-precision, recall, mAP5°/mAP20° with RANSAC as the mean ± sd over ``--draws`` draws a pair, draw 0 alone, and
+precision, recall, mAP5°/mAP20° with RANSAC (or ``--estimator prosac``) as the mean ± sd over ``--draws`` draws a
+pair, draw 0 alone, and
 the matches kept per pair. Each row is what ``evaluate --model lecot:logit@CUT`` gives, without running the
 network once per cut: the network's outputs are decided again under each cut (LeCoT's ``logit_threshold``,
 OANet's and CNe's ``inlier_threshold``). ``--model NN-ratio`` sweeps the baseline's own knob the same way, the
@@ -21,17 +22,20 @@ import numpy as np
 import torch
 
 from matchers.candidates import stored_candidate_mask
+from matchers.estimators import DRAW_METHODS
 from matchers.protocol import GT_INLIER_THRESHOLD
 
 from . import metrics
 from .data import candidate_mask, pair_quantities
-from .evaluate import CUT_KEYS, _load_pairs, _row, evaluate_baseline, parse_model_spec, pruner
+from .evaluate import (CUT_KEYS, ESTIMATOR_LABELS, _load_pairs, _row, evaluate_baseline, parse_model_spec,
+                       pruner)
 
 SWEEP_CANDIDATES = ("nn", "wide", "ratio-mutual")
 NN_RATIO = "NN-ratio"
 
 
-def sweep(matcher, name: str, pairs: list[dict], cuts, candidates: str = "wide", draws: int = 10) -> dict:
+def sweep(matcher, name: str, pairs: list[dict], cuts, candidates: str = "wide", draws: int = 10,
+          estimator: str = "ransac") -> dict:
     """{cut: evaluator summary (``metrics.summarize``) plus ``kept`` (matches per pair)} of ``matcher`` (a
     :func:`matchers.training.evaluate.pruner`) deciding under each cut of ``cuts``, one network pass a pair."""
     key = CUT_KEYS[name]
@@ -55,27 +59,29 @@ def sweep(matcher, name: str, pairs: list[dict], cuts, candidates: str = "wide",
                 pr = {"mask": mask[0].cpu().numpy(), "E": out.outputs["essential"][0].double().cpu().numpy(),
                       "scores": out.score[0].double().cpu().numpy(), "confidence": confidence[0].double().cpu().numpy()}
             rows[cut].append(_row(pr, xs, ys, ys_all, dR, dt, ransac=True, relative=candidates != "nn",
-                                  draws=draws))
+                                  estimator=estimator, draws=draws))
             kept[cut].append(float(pr["mask"].sum()))
     return {cut: {**metrics.summarize(rows[cut]), "kept": float(np.mean(kept[cut]))} for cut in cuts}
 
 
-def sweep_ratio(pairs: list[dict], ratios, mutual: bool = True, draws: int = 10) -> dict:
+def sweep_ratio(pairs: list[dict], ratios, mutual: bool = True, draws: int = 10, estimator: str = "ransac") -> dict:
     """{ratio threshold: evaluator summary plus ``kept``} of NN-ratio (with the mutual check if ``mutual``) + RANSAC,
     the rows of :func:`matchers.training.evaluate.evaluate_baseline`."""
     out = {}
     for ratio in ratios:
-        rows = evaluate_baseline(pairs, ratio=ratio, mutual=mutual, draws=draws)
+        rows = evaluate_baseline(pairs, ratio=ratio, mutual=mutual, estimator=estimator, draws=draws)
         kept = [float(stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), ratio, mutual).sum())
                 for p in pairs]
         out[ratio] = {**metrics.summarize(rows), "kept": float(np.mean(kept))}
     return out
 
 
-def sweep_table(results: dict, spec: str, num_pairs: int, draws: int, knob: str = "cut") -> str:
+def sweep_table(results: dict, spec: str, num_pairs: int, draws: int, knob: str = "cut",
+                estimator: str = "ransac") -> str:
     """Markdown table of :func:`sweep` or :func:`sweep_ratio`: one row per value of the ``knob``."""
-    lines = [f"| {spec}, {knob} | precision | recall | matches kept per pair | mAP5° RANSAC, mean ± sd | range | "
-             "mAP20° RANSAC, mean | mAP5° RANSAC, draw 0 |", "|---" * 8 + "|"]
+    est = ESTIMATOR_LABELS[estimator]
+    lines = [f"| {spec}, {knob} | precision | recall | matches kept per pair | mAP5° {est}, mean ± sd | range | "
+             f"mAP20° {est}, mean | mAP5° {est}, draw 0 |", "|---" * 8 + "|"]
     for cut, s in results.items():
         m5 = 100 * np.asarray(s.get("mAP5_ransac_draws", [s["mAP5_ransac"]]))
         m20 = 100 * np.asarray(s.get("mAP20_ransac_draws", [s["mAP20_ransac"]]))
@@ -83,8 +89,8 @@ def sweep_table(results: dict, spec: str, num_pairs: int, draws: int, knob: str 
         lines.append(f"| {cut:g} | {100 * s['precision']:.2f} | {100 * s['recall']:.2f} | {s['kept']:.1f} | "
                      f"{m5.mean():.2f}{sd} | {m5.min():.2f}–{m5.max():.2f} | {m20.mean():.2f} | "
                      f"{100 * s['mAP5_ransac']:.2f} |")
-    lines.append(f"\n{num_pairs} pairs, {draws} RANSAC draw{'s' if draws > 1 else ''} each (draw 0: evaluate's "
-                 f"RANSAC; draws 1–{draws - 1}: matchers.estimators); precision against ys < {GT_INLIER_THRESHOLD:g}; "
+    lines.append(f"\n{num_pairs} pairs, {draws} {est} draw{'s' if draws > 1 else ''} each (draw 0: evaluate's "
+                 f"{est}; draws 1–{draws - 1}: matchers.estimators); precision against ys < {GT_INLIER_THRESHOLD:g}; "
                  "values in %.")
     return "\n".join(lines)
 
@@ -98,7 +104,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--candidates", choices=SWEEP_CANDIDATES, default="wide")
     p.add_argument("--cuts", type=float, nargs="+", required=True, help="the cuts on the network's logit")
-    p.add_argument("--draws", type=int, default=10, help="RANSAC draws a pair (evaluate --draws)")
+    p.add_argument("--draws", type=int, default=10, help="draws a pair of the estimator (evaluate --draws)")
+    p.add_argument("--estimator", choices=DRAW_METHODS, default="ransac",
+                   help="the pose estimator: RANSAC, or PROSAC in the order of the decision's confidence")
     p.add_argument("--max-pairs", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     a = p.parse_args(argv)
@@ -109,8 +117,8 @@ def main(argv=None) -> int:
     if a.model == NN_RATIO:
         pairs = _load_pairs(a.data, a.max_pairs, "nn" if a.no_mutual else "ratio-mutual")
         spec = NN_RATIO + ("" if a.no_mutual else ", mutual")
-        print(sweep_table(sweep_ratio(pairs, a.cuts, not a.no_mutual, a.draws), spec, len(pairs), a.draws,
-                          "ratio threshold"))
+        print(sweep_table(sweep_ratio(pairs, a.cuts, not a.no_mutual, a.draws, a.estimator), spec, len(pairs),
+                          a.draws, "ratio threshold", a.estimator))
         return 0
     if a.no_mutual:
         p.error("--no-mutual: only with --model NN-ratio")
@@ -127,9 +135,9 @@ def main(argv=None) -> int:
     pairs = _load_pairs(a.data, a.max_pairs, a.candidates)
     matcher = pruner(name, a.weights, a.candidates, decision)
     t0 = time.time()
-    results = sweep(matcher, name, pairs, a.cuts, a.candidates, a.draws)
+    results = sweep(matcher, name, pairs, a.cuts, a.candidates, a.draws, a.estimator)
     print(f"{a.model} ({a.weights or 'bundled'}): {time.time() - t0:.1f} s", file=sys.stderr)
-    print(sweep_table(results, a.model, len(pairs), a.draws))
+    print(sweep_table(results, a.model, len(pairs), a.draws, estimator=a.estimator))
     return 0
 
 
