@@ -20,7 +20,7 @@ import yaml
 import matchers
 from matchers.base import ConfigError, merge_strict
 from matchers.protocol import RATIO_THRESHOLD
-from matchers.pruner import PAPER_PROTOCOL, WIDE_DECISION, WIDE_POST_STEP, WIDE_PROTOCOL
+from matchers.pruner import PAPER_PROTOCOL, WIDE_POST_STEP, WIDE_PROTOCOL
 
 from . import extract, localization, retrieval, triangulate
 from .runtime import executor
@@ -41,12 +41,12 @@ MATCHER_CONFS: dict[str, dict[str, Any]] = {
                   "do_mutual_check": True},
     # the pruners' defaults: every 1-NN match up to ratio 0.95, no mutual check (the wide candidates), with side
     # information (ratio, mutual flag, scale and orientation changes, recorded in the bundled *_wide.pth files);
-    # the network's logit above a cut chosen on hard20 (matchers.pruner.WIDE_DECISION), then PROSAC in the order
-    # of the network's confidence; a set too small for the network is kept unpruned. Measured best on the real
-    # localization and pose sets (docs/results.md, "..., wide candidates", "The headroom above NN-ratio")
-    "lecot": {"name": "lecot", **_WIDE_CANDIDATES, **WIDE_DECISION["lecot"]},
-    "oanet": {"name": "oanet", **_WIDE_CANDIDATES, **WIDE_DECISION["oanet"]},
-    "cne": {"name": "cne", **_WIDE_CANDIDATES, **WIDE_DECISION["cne"]},
+    # then PROSAC in the order of the network's confidence; a set too small for the network is kept unpruned.
+    # Measured best on the real localization and pose sets (docs/results.md, "..., wide candidates", "The
+    # headroom above NN-ratio")
+    "lecot": {"name": "lecot", **_WIDE_CANDIDATES, "decision": "residual_or_logit"},
+    "oanet": {"name": "oanet", **_WIDE_CANDIDATES},
+    "cne": {"name": "cne", **_WIDE_CANDIDATES},
     # the pruners on the NN-ratio matches (the defaults until 2026-12-19: what NN-ratio keeps, pruned; no
     # post-step); LeCoT keeps a candidate by its residual to E or by its first-block logit
     "lecot-ratio": {"name": "lecot", **_PRUNER_CANDIDATES, "decision": "residual_or_logit"},

@@ -147,16 +147,6 @@ candidates")."""
 LOGIT_CUT_KEYS = {"lecot": "logit_threshold", "oanet": "inlier_threshold", "cne": "inlier_threshold"}
 """The conf key of each network's cut on its logit."""
 
-WIDE_DECISION = {"lecot": {"decision": "logit", "logit_threshold": 1.0}, "oanet": {"inlier_threshold": 2.0},
-                 "cne": {}}
-"""How the wide-candidate presets decide: the network's logit above a cut chosen on the hard validation set
-(hard20) by the mean mAP5° of ten RANSAC draws a pair and gated on held-out KITTI-2 (``python -m
-matchers.training.cut_sweep``; model cards, ``docs/results.md``). The cut at 0 kept too many of the wide
-candidates, of which about one in five is consistent, for the estimator that follows. CNe keeps its own rule
-(logit > 0): its hard20 cut (1) passed the relative-pose gate but lost queries in localization on the embedded
-scene and on Herz-Jesus-P8."""
-
-
 class SideMismatchError(UserError, ValueError):
     """A weights file has another number of side-information channels than the conf's ``side`` cues need."""
 

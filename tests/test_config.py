@@ -32,14 +32,12 @@ def test_matcher_nearest_neighbor_is_the_default_nn_ratio():
 @pytest.mark.parametrize("name", ["lecot", "oanet", "cne"])
 def test_pruner_presets_are_wide_ratio_and_paper_protocols(name):
     """As hloc's presets differ from its models' default_conf, ``--matcher lecot`` is the wide candidates with the
-    logit cut chosen for them and the post-step, while ``{name: lecot}`` alone (the registry's default_conf) and ``lecot-ratio`` prune the NN-ratio
+    post-step, while ``{name: lecot}`` alone (the registry's default_conf) and ``lecot-ratio`` prune the NN-ratio
     matches."""
     default = {"name": name, **matchers.get(name).default_conf}
     assert default["ratio_threshold"] == 0.8 and default["do_mutual_check"] and default["small_input"] == "nn"
     assert config.load(None, [], matcher=f"{name}-ratio")["matcher"] == default
-    cut = {"lecot": {"decision": "logit", "logit_threshold": 1.0}, "oanet": {"inlier_threshold": 2.0},
-           "cne": {}}[name]
-    wide = {**default, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0, **cut}
+    wide = {**default, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0}
     assert config.load(None, [], matcher=name)["matcher"] == wide
     assert config.load(None, [], matcher=f"{name}-wide")["matcher"] == wide
     paper = config.load(None, [], matcher=f"{name}-paper")["matcher"]
@@ -54,8 +52,8 @@ def test_every_registered_matcher_has_a_preset_and_presets_are_copies():
     assert set(matchers.available()) - not_matchers <= names
     for preset in config.MATCHER_CONFS:
         assert config.validate({"matcher": config.matcher_conf(preset)})["matcher"]["name"] in matchers.available()
-    config.matcher_conf("lecot")["decision"] = "residual"
-    assert config.MATCHER_CONFS["lecot"]["decision"] == "logit"
+    config.matcher_conf("lecot")["decision"] = "logit"
+    assert config.MATCHER_CONFS["lecot"]["decision"] == "residual_or_logit"
 
 
 def test_unknown_preset_is_refused_listing_the_presets():
@@ -134,15 +132,14 @@ MATCHER = {
     "sift_nn-ratio.yaml": ("NN-ratio", {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True}),
     "sift_nn-mutual.yaml": ("NN-mutual", {"name": "nearest_neighbor", "ratio_threshold": None,
                                           "do_mutual_check": True}),
-    "sift_lecot.yaml": ("lecot", {"name": "lecot", **WIDE, "decision": "logit", "logit_threshold": 1.0,
-                                  "inlier_threshold": 1e-4}),
-    "sift_lecot_wide.yaml": ("lecot-wide", {"name": "lecot", **WIDE, "decision": "logit", "logit_threshold": 1.0,
+    "sift_lecot.yaml": ("lecot", {"name": "lecot", **WIDE, "decision": "residual_or_logit", "inlier_threshold": 1e-4}),
+    "sift_lecot_wide.yaml": ("lecot-wide", {"name": "lecot", **WIDE, "decision": "residual_or_logit",
                                             "inlier_threshold": 1e-4}),
     "sift_lecot_ratio.yaml": ("lecot-ratio", {"name": "lecot", **PRUNER, "decision": "residual_or_logit",
                                               "inlier_threshold": 1e-4}),
     "sift_lecot_paper.yaml": ("lecot-paper", {"name": "lecot", **PAPER, "decision": "residual",
                                               "inlier_threshold": 1e-4}),
-    "sift_oanet.yaml": ("oanet", {"name": "oanet", **WIDE, "inlier_threshold": 2.0}),
+    "sift_oanet.yaml": ("oanet", {"name": "oanet", **WIDE, "inlier_threshold": 0.0}),
     "sift_cne.yaml": ("cne", {"name": "cne", **WIDE, "inlier_threshold": None}),
 }
 """Each Aachen config's matcher section as it was written before, and the preset it equals."""

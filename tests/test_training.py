@@ -306,24 +306,6 @@ def test_evaluate_model_spec_sets_the_logit_cut(tiny_dump, capsys):
     assert float(rows["lecot:logit@-50"][3]) > 0 and float(rows["lecot:logit@50"][3]) == 0  # recall: all, none
 
 
-def tev_build(name):
-    from matchers.training.evaluate import build_model
-    torch.manual_seed(0)
-    return build_model(name)
-
-
-def test_validation_on_wide_candidates_decides_as_the_wide_presets(tiny_dump):
-    from matchers.pruner import WIDE_DECISION
-    from matchers.training import train as ttrain
-    net, pairs = tev_build("lecot"), tdata.read_pairs(tiny_dump)[:2]
-    low, high = (ttrain.validate(net, "lecot", pairs, None, decision="logit", cut=c) for c in (-50.0, 50.0))
-    assert low["recall"] > 0 and high["recall"] == 0
-    assert ttrain.VAL_DECISION["wide"] == WIDE_DECISION["lecot"]["decision"]
-    assert ttrain.val_cut("lecot", "wide") == WIDE_DECISION["lecot"]["logit_threshold"]
-    assert ttrain.val_cut("oanet", "wide") == WIDE_DECISION["oanet"]["inlier_threshold"]
-    assert ttrain.val_cut("cne", "ratio-mutual") is None and ttrain.val_cut("lecot", "nn") is None
-
-
 def test_cut_sweep_rows_are_the_evaluators_at_each_cut(tiny_dump, capsys):
     """One network pass decided under several cuts gives, cut for cut, the rows ``evaluate --model lecot:logit@CUT``
     prints after a pass of its own."""

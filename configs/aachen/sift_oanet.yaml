@@ -8,6 +8,6 @@ matcher:
   ratio_threshold: 0.95
   do_mutual_check: false
   small_input: nn
-  inlier_threshold: 2.0     # logit > 2 (chosen on hard20, matchers.pruner.WIDE_DECISION)
+  inlier_threshold: 0.0     # logit > 0
   ransac: prosac
   min_matches: 0

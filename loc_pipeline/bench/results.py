@@ -21,7 +21,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
-from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, WIDE_DECISION
+from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS
 
 from . import results_tables as tables
 from ..formats.io import atomic_write_text
@@ -100,42 +100,35 @@ KITTI2_DUMP_V3 = Step("dump", ("loc_pipeline.dump", *KITTI2, "--night-fraction",
 NO_POST_STEP = ("--set", "matcher.ransac=null")
 FLOOR_15 = ("--set", "matcher.min_matches=15")
 RANSAC_POST_STEP = ("--set", "matcher.ransac=opencv")
-CUT_AT_ZERO = {"lecot": ("--set", "matcher.decision=residual_or_logit", "--set", "matcher.logit_threshold=0"),
-               "oanet": ("--set", "matcher.inlier_threshold=0")}
-"""The wide presets' decision as it was until 2026-12-21, the network's logit cut at 0 (LeCoT's residual or logit),
-for the rows measured then."""
+RANSAC_CUTS = {"lecot": ("logit", 1.0), "oanet": (None, 2.0), "cne": (None, 1.0)}
+"""Each network's logit cut that scores highest on hard20 over ten RANSAC draws a pair (LeCoT's with the decision
+``logit``; the ``cuts`` section). The presets keep the cut at 0: with PROSAC, their post-step, these cuts score
+lower (the headroom section)."""
 
 
-def preset_cut(name: str) -> float | None:
-    """The logit cut of pruner ``name``'s wide preset (``matchers.pruner.WIDE_DECISION``); None for its own rule."""
-    cut = WIDE_DECISION[name].get(CUT_KEYS[name])
-    return None if cut is None else float(cut)
+def cut_spec(name: str) -> str:
+    """The evaluator's ``--model`` entry of network ``name`` at its ``RANSAC_CUTS`` cut, e.g. ``lecot:logit@1``."""
+    decision, cut = RANSAC_CUTS[name]
+    return f"{name}{':' + decision if decision else ''}@{cut:g}"
 
 
-def preset_spec(name: str) -> str:
-    """The evaluator's ``--model`` entry that decides as pruner ``name``'s wide preset, e.g. ``lecot:logit@1``."""
-    decision = WIDE_DECISION[name].get("decision")
-    cut = preset_cut(name)
-    return f"{name}{':' + decision if decision else ''}{'' if cut is None else f'@{cut:g}'}"
+def cut_args(name: str) -> tuple[str, ...]:
+    """``--set`` arguments giving preset ``name`` its ``RANSAC_CUTS`` cut."""
+    decision, cut = RANSAC_CUTS[name]
+    return (*(("--set", f"matcher.decision={decision}") if decision else ()),
+            "--set", f"matcher.{CUT_KEYS[name]}={cut:g}")
 
 
 def wide_rows(name: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
-    """Pruner ``name``'s localization rows on the wide candidates: without the post-step, with PROSAC, with PROSAC and
-    COLMAP's 15-match floor per pair (``min_matches``) and with OpenCV's RANSAC as the post-step instead; for a
-    preset with a logit cut, its own row first and those four with the cut at 0 (the preset until 2026-12-21)."""
-    cut = preset_cut(name)
-    if cut is None:
-        plain = ("--matcher", name)
-        return ((f"{name} without its post-step", (*plain, *NO_POST_STEP)),
-                (f"{name} (the default: PROSAC post-step)", plain),
-                (f"{name}, PROSAC and at least 15 matches a pair", (*plain, *FLOOR_15)),
-                (f"{name}, RANSAC post-step", (*plain, *RANSAC_POST_STEP)))
-    zero = ("--matcher", name, *CUT_AT_ZERO[name])
-    return ((f"{name} (the default: logit > {cut:g}, PROSAC post-step)", ("--matcher", name)),
-            (f"{name}, cut at 0, without its post-step", (*zero, *NO_POST_STEP)),
-            (f"{name}, cut at 0, PROSAC post-step (the default until 2026-12-21)", zero),
-            (f"{name}, cut at 0, PROSAC and at least 15 matches a pair", (*zero, *FLOOR_15)),
-            (f"{name}, cut at 0, RANSAC post-step", (*zero, *RANSAC_POST_STEP)))
+    """Pruner ``name``'s localization rows on the wide candidates: without the post-step, with PROSAC (the default),
+    with PROSAC and COLMAP's 15-match floor per pair (``min_matches``), with OpenCV's RANSAC as the post-step
+    instead, and with PROSAC after the logit cut of ``RANSAC_CUTS``."""
+    plain = ("--matcher", name)
+    return ((f"{name} without its post-step", (*plain, *NO_POST_STEP)),
+            (f"{name} (the default: PROSAC post-step)", plain),
+            (f"{name}, PROSAC and at least 15 matches a pair", (*plain, *FLOOR_15)),
+            (f"{name}, RANSAC post-step", (*plain, *RANSAC_POST_STEP)),
+            (f"{name}, logit > {RANSAC_CUTS[name][1]:g}, PROSAC post-step", (*plain, *cut_args(name))))
 
 
 WIDE_LOCALIZATION = (("NN-ratio", ()), *wide_rows("lecot"), *wide_rows("oanet"), *wide_rows("cne"),
@@ -154,9 +147,9 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
     """The headroom table's rows on one dump: every pruner on both candidate kinds with RANSAC and PROSAC, the
     baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators; the
     wide rows are also scored over ten draws a pair of either estimator (``--draws``); on the wide candidates the
-    networks decide both with the cut at 0 and with their presets' cut (:func:`preset_spec`)."""
+    networks decide both with their default cut at 0 and with the cuts of ``RANSAC_CUTS``."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
-    cuts = tuple(preset_spec(name) for name in PRUNERS if preset_cut(name) is not None)
+    cuts = tuple(cut_spec(name) for name in PRUNERS)
     steps = [evaluate(f"{kind} {est}", data, nets + (cuts if kind == "wide" else ()), "--candidates", kind,
                       "--oracle", "--estimator", est,
                       *(("--candidate-recall",) if kind == "wide" and est == "ransac" else ()),
@@ -256,7 +249,7 @@ def sections() -> list[Section]:
         Section("headroom", "The headroom above NN-ratio: wide candidates, side information, estimators", (
             HARD20_DUMP, KITTI2_DUMP_V3, *headroom_steps("hard20.h5"), *headroom_steps("kitti2_val_v3.h5")),
             tables.render_evaluator_rows, 260, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
-        Section("cuts", "The wide presets' logit cut, chosen on hard20", (
+        Section("cuts", "The logit cut of the wide candidates, swept on hard20", (
             HARD20_DUMP, KITTI2_DUMP_V3, *sweep_steps("hard20.h5"), *sweep_steps("kitti2_val_v3.h5")),
             tables.render_sweeps, 60, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
         Section("dumps", "Bundled weights on dumps of the pipeline's features", (

@@ -97,17 +97,14 @@ def predict(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch.Te
 
 def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
                    rng: np.random.Generator | None = None, decision: str = "residual",
-                   candidates: str = "nn", side=(), estimator: str = "ransac", draws: int = 1,
-                   cut: float | None = None) -> list[dict]:
+                   candidates: str = "nn", side=(), estimator: str = "ransac", draws: int = 1) -> list[dict]:
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC; ``draws`` > 1: :func:`pose_draws`) of one
     matcher (:func:`pruner`), or of a bare network (one being trained, fed the side cues ``side``), which then
-    decides as matcher ``name`` with ``decision`` and the logit ``cut`` (its default when None). The pose with "RANSAC" is ``estimator``'s
+    decides as matcher ``name`` with ``decision``. The pose with "RANSAC" is ``estimator``'s
     (:mod:`matchers.estimators`); ``prosac`` samples the kept matches in the order of the decision's confidence (of
     their ratio where the set is too small for the network)."""
     if not isinstance(model, PrunerMatcher):
         conf = {"decision": decision} if name == "lecot" else {}
-        if cut is not None:
-            conf[CUT_KEYS[name]] = cut
         model = matchers.get(name).around(model, {**conf, "side": list(side)})
     rows = []
     for p in pairs:

@@ -24,7 +24,6 @@ from tqdm import tqdm
 
 from matchers.lecot import LeCoT
 from matchers.protocol import RATIO_THRESHOLD
-from matchers.pruner import LOGIT_CUT_KEYS, WIDE_DECISION
 from matchers.side import CUES
 
 from . import metrics
@@ -41,16 +40,10 @@ VAL_METRICS = ("mAP20_noransac", "mAP5_ransac", "mAP5_prosac")
 RANSAC or USAC's PROSAC (the pruner presets' post-step, sampling by the network's confidence) fits to the kept
 matches."""
 VAL_DECISION = {"nn": "residual", "ratio-mutual": LeCoT.default_conf["decision"],
-                "wide": WIDE_DECISION["lecot"]["decision"]}
+                "wide": LeCoT.default_conf["decision"]}
 """LeCoT's inlier decision during validation, by candidates: the paper's residual rule on every 1-NN match (the
-OANet protocol, as :mod:`matchers.training.evaluate` scores it), the localization presets' decision on the NN-ratio
-or wide candidates they give the network."""
-
-
-def val_cut(name: str, candidates: str) -> float | None:
-    """The logit cut of validation: the wide preset's (``matchers.pruner.WIDE_DECISION``) on the wide candidates,
-    None (the network's own rule) where the preset sets none and on the other candidates."""
-    return WIDE_DECISION[name].get(LOGIT_CUT_KEYS[name]) if candidates == "wide" else None
+OANet protocol, as :mod:`matchers.training.evaluate` scores it), the localization matcher's default decision on
+the NN-ratio or wide candidates it gives the network. OANet and CNe always decide by ``logit > 0``."""
 RESUME_MUST_MATCH = ("model", "candidates", "min_corr", "side")
 """Arguments that decide which pairs a run trains on: ``--resume`` refuses a checkpoint made with other values."""
 
@@ -132,7 +125,7 @@ def _to(batch: dict, device: torch.device) -> dict:
 
 def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bool = False,
              candidates: str = "nn", decision: str = "residual", side=(), estimator: str = "ransac",
-             draws: int = 1, cut: float | None = None) -> dict:
+             draws: int = 1) -> dict:
     """mAP without RANSAC (the released criterion), with ``estimator``'s pose when ``ransac``, and P/R/F on the
     validation pairs; the estimated pose's metrics keep the ``_ransac`` suffix whichever estimator fits it. With
     ``draws`` > 1 (RANSAC only) ``mAP5_ransac`` and ``mAP20_ransac`` are the means over that many RANSAC draws a
@@ -144,8 +137,7 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bo
     if cpu:
         net.cpu()
     rows = evaluate_model(net, name, pairs, ransac=ransac, max_corr=max_corr, rng=np.random.default_rng(0),
-                          candidates=candidates, decision=decision, side=side, estimator=estimator, draws=draws,
-                          cut=cut)
+                          candidates=candidates, decision=decision, side=side, estimator=estimator, draws=draws)
     if cpu:
         net.to(dev)
     net.train(was)
@@ -373,7 +365,7 @@ def validate_and_select(state: State, a, val_pairs: list[dict], log: Log, record
     prosac = a.val_metric == "mAP5_prosac"
     m = validate(state.net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric != "mAP20_noransac",
                  candidates=a.candidates, decision=VAL_DECISION[a.candidates], side=a.side,
-                 estimator="prosac" if prosac else "ransac", draws=a.val_draws, cut=val_cut(a.model, a.candidates))
+                 estimator="prosac" if prosac else "ransac", draws=a.val_draws)
     if prosac:
         m = {k.replace("_ransac", "_prosac"): v for k, v in m.items()}
     log.row({"val_mAP5_ransac": m.get("mAP5_ransac", ""), "val_mAP5_prosac": m.get("mAP5_prosac", ""),
@@ -420,10 +412,10 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--num-corr", type=int, default=None, help="subsample every pair to at most this many")
     p.add_argument("--candidates", choices=sorted(VAL_DECISION), default="nn",
-                   help="train and validate on every 1-NN correspondence (the papers), only on those passing "
-                        f"ratio {RATIO_THRESHOLD} and the mutual check (ratio-mutual) or on the wide candidates; "
-                        "LeCoT validates with the paper's residual rule on the first and with the presets' "
-                        "decision on the others, every network with its wide preset's logit cut on the wide ones")
+                   help="train and validate on every 1-NN correspondence (the papers) or only on those passing "
+                        f"ratio {RATIO_THRESHOLD} and the mutual check (what the localization matcher gives a "
+                        "pruner); LeCoT validates with the paper's residual rule on the first and with the "
+                        "matcher's default decision on the second")
     p.add_argument("--side", nargs="*", default=[], choices=list(CUES), metavar="CUE",
                    help=f"side cues fed as extra input channels ({', '.join(CUES)}; matchers.side), recorded in "
                         "the checkpoint; --init from weights without them widens the input with zero weights")
