@@ -209,6 +209,13 @@ def test_val_draws_select_on_the_mean_over_ransac_draws(tiny_dump, tmp_path):
     assert len(vals) == 1 and summary["best_acc"] == pytest.approx(vals[0]) and vals[0] == pytest.approx(m["mAP5_ransac"])
     with pytest.raises(SystemExit):
         parse_args(["--model", "cne", "--train", str(tiny_dump), "--iters", "1", "--val-draws", "3"])
+    prosac = tmp_path / "prosac"
+    _train("cne", tiny_dump, prosac, 2, [*args[:5], "mAP5_prosac", *args[6:]])
+    with open(prosac / "log.csv") as f:
+        got = [float(r["val_mAP5_prosac"]) for r in csv.DictReader(f) if r["val_mAP5_prosac"]]
+    m = validate(load_model("cne", prosac / "model_best.pth"), "cne", tdata.read_pairs(tiny_dump), None, ransac=True,
+                 estimator="prosac", draws=3)
+    assert len(got) == 1 and got[0] == pytest.approx(m["mAP5_ransac"])
 
 
 def test_val_metric_with_prosac_selects_and_logs_its_own_column(tiny_dump, tmp_path):

@@ -440,8 +440,8 @@ def parse_args(argv=None):
     p.add_argument("--val-pairs", type=int, default=None, help="validate on about K pairs spread evenly over the file")
     p.add_argument("--val-num-corr", type=int, default=None, help="subsample validation pairs to this many")
     p.add_argument("--val-draws", type=int, default=1,
-                   help="with --val-metric mAP5_ransac: the mean over this many RANSAC draws a pair (one draw is "
-                        "one estimate of a random process; docs/results.md)")
+                   help="with --val-metric mAP5_ransac or mAP5_prosac: the mean over this many draws a pair of the "
+                        "estimator (one draw is one estimate of a random process; docs/results.md)")
     p.add_argument("--save-every", type=int, default=1000)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
@@ -455,8 +455,9 @@ def parse_args(argv=None):
                    help="interrupt at this iteration (checkpointed; continue with --resume and the same --iters)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
-    if a.val_draws < 1 or (a.val_draws > 1 and a.val_metric != "mAP5_ransac"):
-        p.error(f"--val-draws {a.val_draws}: a whole number >= 1, above 1 only with --val-metric mAP5_ransac")
+    if a.val_draws < 1 or (a.val_draws > 1 and a.val_metric == "mAP20_noransac"):
+        p.error(f"--val-draws {a.val_draws}: a whole number >= 1, above 1 only with --val-metric mAP5_ransac or "
+                "mAP5_prosac")
     return a
 
 
