@@ -172,11 +172,20 @@ SWEEPS = (("lecot:logit", SWEEP_CUTS), ("lecot:residual_or_logit", ("0", "0.5", 
 the reference's own knob, NN-ratio's ratio threshold (with the mutual check)."""
 
 
+PROSAC_SWEEPS = (("lecot:logit", ("-0.5", "0", "0.5", "1", "2")), ("lecot:residual_or_logit", ("0", "1")),
+                 ("oanet", ("-0.5", "0", "0.5", "1", "2")))
+"""The same sweeps with PROSAC, the presets' post-step, around the cuts RANSAC prefers."""
+
+
 def sweep_steps(data: str) -> tuple[Step, ...]:
-    """``cut_sweep`` of every network of ``SWEEPS`` on the wide candidates of one dump, ten RANSAC draws a pair."""
-    return tuple(Step(f"{Path(data).stem} {model}", ("matchers.training.cut_sweep", "--model", model, "--data",
-                                                     f"$RUNS/dumps/{data}", "--cuts", *cuts, "--draws", "10",
-                                                     "--threads", "1")) for model, cuts in SWEEPS)
+    """``cut_sweep`` of every network of ``SWEEPS`` on the wide candidates of one dump, ten RANSAC draws a pair, and
+    of ``PROSAC_SWEEPS`` with ten PROSAC draws."""
+    def step(model, cuts, *prosac):
+        return Step(f"{Path(data).stem} {model}{' prosac' if prosac else ''}",
+                    ("matchers.training.cut_sweep", "--model", model, "--data", f"$RUNS/dumps/{data}", "--cuts", *cuts,
+                     "--draws", "10", *prosac, "--threads", "1"))
+    return (*(step(model, cuts) for model, cuts in SWEEPS),
+            *(step(model, cuts, "--estimator", "prosac") for model, cuts in PROSAC_SWEEPS))
 
 
 def sections() -> list[Section]:
