@@ -1,4 +1,5 @@
-"""OANet (Zhang et al., ICCV 2019): order-aware network with differentiable pooling; inlier ⇔ logit > ``inlier_threshold``."""
+"""OANet (Zhang et al., ICCV 2019): order-aware network with differentiable pooling; inlier ⇔ logit > cut
+(``inlier_threshold``, 0 by default)."""
 from __future__ import annotations
 
 import torch

@@ -147,6 +147,7 @@ candidates")."""
 LOGIT_CUT_KEYS = {"lecot": "logit_threshold", "oanet": "inlier_threshold", "cne": "inlier_threshold"}
 """The conf key of each network's cut on its logit."""
 
+
 class SideMismatchError(UserError, ValueError):
     """A weights file has another number of side-information channels than the conf's ``side`` cues need."""
 

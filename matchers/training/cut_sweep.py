@@ -2,14 +2,14 @@
 
 ``python -m matchers.training.cut_sweep --model lecot:logit --data hard20.h5 --candidates wide --cuts 0 0.5 1 2
 --draws 10`` prints one row per cut with the relative-pose evaluator's numbers (``matchers.training.evaluate``):
-precision, recall, mAP5°/mAP20° with RANSAC (or ``--estimator prosac``) as the mean ± sd over ``--draws`` draws a
-pair, draw 0 alone, and
-the matches kept per pair. Each row is what ``evaluate --model lecot:logit@CUT`` gives, without running the
-network once per cut: the network's outputs are decided again under each cut (LeCoT's ``logit_threshold``,
-OANet's and CNe's ``inlier_threshold``). ``--model NN-ratio`` sweeps the baseline's own knob the same way, the
-ratio threshold (``--cuts 0.75 0.8 0.85``, with the mutual check unless ``--no-mutual``), as the evaluator's
-NN-ratio rows score it. A network's cut at 0 was not chosen for the RANSAC it feeds: on the wide
-candidates, where one candidate in five is consistent, a stricter cut can give the estimator a cleaner set.
+precision, recall, the matches kept per pair, mAP5°/mAP20° with RANSAC (or ``--estimator prosac``) as the mean ± sd
+over ``--draws`` draws a pair, and draw 0 alone. Each row is what ``evaluate --model lecot:logit@CUT`` gives,
+without running the network once per cut: the network's outputs are decided again under each cut (LeCoT's
+``logit_threshold``, OANet's and CNe's ``inlier_threshold``). ``--model NN-ratio`` sweeps the baseline's own knob the
+same way, the ratio threshold (``--cuts 0.75 0.8 0.85``, with the mutual check unless ``--no-mutual``), as the
+evaluator's NN-ratio rows score it. The cut at 0 was not chosen for the estimator that follows: on the wide
+candidates, where one candidate in five is consistent, a stricter cut gives RANSAC a cleaner set, while PROSAC,
+which samples the most confident matches first, loses from it (``docs/results.md``).
 """
 from __future__ import annotations
 
@@ -131,7 +131,8 @@ def main(argv=None) -> int:
     if name not in CUT_KEYS:
         p.error(f"--model {a.model}: one of {', '.join(CUT_KEYS)} or {NN_RATIO}")
     if name == "lecot" and decision == "residual":
-        p.error("--model lecot: the paper's residual rule has no logit cut; sweep lecot:logit or lecot:residual_or_logit")
+        p.error("--model lecot: the paper's residual rule has no logit cut; "
+                "sweep lecot:logit or lecot:residual_or_logit")
     pairs = _load_pairs(a.data, a.max_pairs, a.candidates)
     matcher = pruner(name, a.weights, a.candidates, decision)
     t0 = time.time()

@@ -151,8 +151,8 @@ def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool, estimat
 
 def pose_draws(xs: np.ndarray, dR, dt, mask: np.ndarray, draws: int, estimator: str = "ransac",
                confidence: np.ndarray | None = None) -> list[tuple[float, float]]:
-    """(err_q, err_t) of ``estimator``'s draws 1 … ``draws`` − 1 on the masked correspondences (``xs`` (N, 4); PROSAC
-    in the order of ``confidence``): the same pair scored again with generator states of their own
+    """(err_q, err_t) of ``estimator``'s draws 1 … ``draws`` − 1 on the masked correspondences (``xs`` (N, 4);
+    PROSAC in the order of ``confidence``): the same pair scored again with generator states of their own
     (:mod:`matchers.estimators`); draw 0 is the row's own."""
     return [metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=mask, method=estimator, confidence=confidence,
                                    draw=k) for k in range(1, draws)]
