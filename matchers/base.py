@@ -47,6 +47,16 @@ def merge_strict(defaults: Mapping[str, Any], overrides: Mapping[str, Any], wher
     return merged
 
 
+def check_numbers(conf: Mapping[str, Any], defaults: Mapping[str, Any], where: str) -> None:
+    """ConfigError naming ``where.key`` for a key whose default is a number (a float) and whose value is text or
+    another non-number; null stays allowed (e.g. ``ratio_threshold: null``, no ratio test)."""
+    for key, default in defaults.items():
+        value = conf.get(key)
+        if (isinstance(default, float) and value is not None
+                and (isinstance(value, bool) or not isinstance(value, (int, float)))):
+            raise ConfigError(f"'{where}.{key}' must be a number, got {value!r}")
+
+
 class BaseModel(nn.Module, metaclass=ABCMeta):
     """Base class of every matcher: one subclass per module in ``matchers/`` (hloc's dynamic_load rule)."""
 
@@ -57,7 +67,9 @@ class BaseModel(nn.Module, metaclass=ABCMeta):
         super().__init__()
         conf = dict(conf or {})
         conf.pop("name", None)
-        self.conf = merge_strict(self.default_conf, conf, type(self).__module__.split(".")[-1])
+        where = type(self).__module__.split(".")[-1]
+        self.conf = merge_strict(self.default_conf, conf, where)
+        check_numbers(self.conf, self.default_conf, where)
         self.required_inputs = list(self.required_inputs)
         self._init(self.conf)
 

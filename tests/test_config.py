@@ -181,3 +181,13 @@ def test_removed_keys_at_their_former_default_load_others_are_refused(tmp_path):
         config.load(path)
     path.write_text("retrieval:\n  vocabulary_size: 32\n  pca_whitening: false\n")
     assert config.load(path)["retrieval"]["vocabulary_size"] == 32
+
+
+@pytest.mark.parametrize("preset,key", [("lecot", "logit_threshold"), ("oanet", "inlier_threshold"),
+                                        ("cne", "ransac_threshold")])
+def test_a_matcher_number_given_as_text_is_refused_by_name(preset, key):
+    with pytest.raises(ConfigError, match=f"'matcher.{key}' must be a number, got 'abc'"):
+        config.load(None, [f"matcher.{key}=abc"], matcher=preset)
+    with pytest.raises(ConfigError, match=f"'{preset}.{key}' must be a number"):
+        matchers.get(preset)({key: "abc", "weights": "random"})
+    assert config.load(None, ["matcher.ratio_threshold=null"], matcher=preset)["matcher"]["ratio_threshold"] is None
