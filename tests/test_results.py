@@ -165,7 +165,9 @@ def test_a_draws_run_gives_its_rows_and_a_second_table_of_its_draws(tmp_path):
                                             + draws_table([("oanet", one)], 10, "prosac") + "\n")
     prosac_step = results.Step("prosac", (*steps[-1].argv, "--estimator", "prosac", "--draws", "3"))
     section = results.Section("x", "X", (*steps[:-1], draws_step, prosac_step), results_tables.render_evaluator_rows, 1)
-    ransac_draws, prosac_draws = section.render(section, tmp_path, tmp_path).split("| method | mAP5° PROSAC, mean")
+    text = section.render(section, tmp_path, tmp_path)
+    assert "| oanet, PROSAC | — | — | — | 50.00 |" in text.split(results_tables.DRAWS_HEAD)[0]
+    ransac_draws, prosac_draws = text.split("| method | mAP5° PROSAC, mean")
     assert "| oanet |" not in ransac_draws.split(results_tables.DRAWS_HEAD)[1]
     assert "| oanet | 60.00 ± 10.00 |" in prosac_draws and "3 PROSAC draws each" in prosac_draws
 

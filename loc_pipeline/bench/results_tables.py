@@ -180,17 +180,28 @@ def render_evaluator_rows(section, raw: Path, runs: Path) -> str:
         if step.argv[0] != "matchers.training.evaluate":
             continue
         got, footer = evaluator_rows(raw / f"{step.key}.stdout")
-        rows += got
+        rows += [estimator_named(row, step.argv) for row in got]
         if "--draws" in step.argv:
             draws_head, got, draws_footer = draws_rows(raw / f"{step.key}.stdout")
             kept, _ = draws.setdefault(tuple(draws_head), ([], draws_footer))
             kept += got
     head = ("| method | precision | recall | F-score | mAP5° RANSAC | mAP20° RANSAC | mAP5° no RANSAC | "
             "mAP20° no RANSAC |\n|---|---|---|---|---|---|---|---|")
-    out = [head, *rows, "", footer]
+    out = [head, *rows, "", footer.split(" Pose by ")[0]]
     for draws_head, (got, draws_footer) in draws.items():
         out += ["", *draws_head, *got, "", draws_footer]
     return "\n".join(out)
+
+
+def estimator_named(row: str, argv) -> str:
+    """An evaluator row of a run with ``--estimator prosac`` or ``magsac`` with the estimator in its method cell
+    (the baselines' rows name it already), so that it reads right under the section's RANSAC columns."""
+    est = argv[list(argv).index("--estimator") + 1] if "--estimator" in argv else "ransac"
+    label = {"prosac": "PROSAC", "magsac": "MAGSAC"}.get(est)
+    cells = row.split("|")
+    if label is None or label in cells[1]:
+        return row
+    return "|".join([cells[0], f" {cells[1].strip()}, {label} ", *cells[2:]])
 
 
 def render_sweeps(section, raw: Path, runs: Path) -> str:
@@ -203,7 +214,7 @@ def render_sweeps(section, raw: Path, runs: Path) -> str:
         lines = path.read_text().splitlines() if path.exists() else []
         if not any(s.startswith("| ") for s in lines):
             raise TableError(f"{path}: no cut_sweep table in it")
-        out += [f"**{step.key}**", "", *(s for s in lines if s.strip()), ""]
+        out += [f"**{step.key}**", "", *"\n".join(lines).strip().splitlines(), ""]
     return "\n".join(out).rstrip()
 
 
