@@ -28,7 +28,7 @@ from matchers.protocol import GT_INLIER_THRESHOLD
 from . import metrics
 from .data import candidate_mask, pair_quantities
 from .evaluate import (CUT_KEYS, ESTIMATOR_LABELS, _load_pairs, _row, evaluate_baseline, parse_model_spec,
-                       pruner)
+                       prediction, prune_pair, pruner, unpruned)
 
 SWEEP_CANDIDATES = ("nn", "wide", "ratio-mutual")
 NN_RATIO = "NN-ratio"
@@ -39,28 +39,29 @@ def sweep(matcher, name: str, pairs: list[dict], cuts, candidates: str = "wide",
     """{cut: evaluator summary (``metrics.summarize``) plus ``kept`` (matches per pair)} of ``matcher`` (a
     :func:`matchers.training.evaluate.pruner`) deciding under each cut of ``cuts``, one network pass a pair."""
     key = CUT_KEYS[name]
+    own = matcher.conf[key]
     rows = {cut: [] for cut in cuts}
     kept = {cut: [] for cut in cuts}
-    for p in pairs:
-        xs_all, ys_all = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
-        idx = np.nonzero(candidate_mask(p, candidates))[0]
-        xs, ys = xs_all[idx], ys_all[idx]
-        dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
-        out = None
-        if len(xs) >= matcher.net.min_points:
-            out = matcher.prune(torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None],
-                                {k: v[None] for k, v in pair_quantities(p, idx).items()})
-        for cut in cuts:
-            if out is None:
-                pr = {"mask": np.ones(len(xs), bool), "E": None, "confidence": -p["ratios"].reshape(-1)[idx]}
-            else:
-                matcher.conf[key] = cut
-                mask, confidence = matcher.decide(out.outputs)
-                pr = {"mask": mask[0].cpu().numpy(), "E": out.outputs["essential"][0].double().cpu().numpy(),
-                      "scores": out.score[0].double().cpu().numpy(), "confidence": confidence[0].double().cpu().numpy()}
-            rows[cut].append(_row(pr, xs, ys, ys_all, dR, dt, ransac=True, relative=candidates != "nn",
-                                  estimator=estimator, draws=draws))
-            kept[cut].append(float(pr["mask"].sum()))
+    try:
+        for p in pairs:
+            xs_all, ys_all = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
+            idx = np.nonzero(candidate_mask(p, candidates))[0]
+            xs, ys = xs_all[idx], ys_all[idx]
+            dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
+            pruned = None
+            if len(xs) >= matcher.net.min_points:
+                pruned = prune_pair(matcher, xs, pair_quantities(p, idx))
+            for cut in cuts:
+                if pruned is None:
+                    pr = unpruned(p, idx)
+                else:
+                    matcher.conf[key] = cut
+                    pr = prediction(pruned, *matcher.decide(pruned.outputs))
+                rows[cut].append(_row(pr, xs, ys, ys_all, dR, dt, ransac=True, relative=candidates != "nn",
+                                      estimator=estimator, draws=draws))
+                kept[cut].append(float(pr["mask"].sum()))
+    finally:
+        matcher.conf[key] = own
     return {cut: {**metrics.summarize(rows[cut]), "kept": float(np.mean(kept[cut]))} for cut in cuts}
 
 

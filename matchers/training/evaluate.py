@@ -6,10 +6,10 @@ baselines NN + RANSAC, NN-ratio(0.8) + RANSAC and NN-ratio(0.8, mutual) + RANSAC
 decides as its registered matcher does (:meth:`matchers.pruner.PrunerMatcher.prune`, without the RANSAC
 post-step); without RANSAC the pose is recovered from its ê on the correspondences it scores highest. Plain
 ``lecot`` is the paper's rule; ``lecot:logit`` and ``lecot:residual_or_logit`` evaluate the matcher's other inlier
-decisions (``matchers.lecot``); ``@CUT`` after a name (``lecot:logit@1``, ``oanet@2``) sets the cut on the network's
-logit (LeCoT's ``logit_threshold``, OANet's and CNe's ``inlier_threshold``). ``--candidates ratio-mutual`` feeds the networks only the correspondences hloc's
-NN-ratio (0.8, mutual) keeps, as the localization configs' pre-filter does (``data.candidate_mask``: it needs
-a dump with ``ratios1``); recall is still counted against every ground-truth inlier of the 1-NN set, and a pair
+decisions (``matchers.lecot``); ``@CUT`` after a name (``lecot:logit@1``, ``oanet@2``) sets the cut on the
+network's logit (LeCoT's ``logit_threshold``, OANet's and CNe's ``inlier_threshold``). ``--candidates ratio-mutual``
+feeds the networks only the correspondences hloc's NN-ratio (0.8, mutual) keeps, as the localization configs'
+pre-filter does (``data.candidate_mask``: it needs a dump with ``ratios1``); recall is still counted against every ground-truth inlier of the 1-NN set, and a pair
 with fewer candidates than the network accepts keeps them all (the matcher's ``small_input: nn``).
 ``--candidates union`` runs the networks on every 1-NN match and also keeps the NN-ratio (0.8, mutual) matches
 whatever they decide (measured, not a matcher option: ``docs/results.md``). ``--estimator prosac|magsac``
@@ -35,7 +35,7 @@ import matchers
 from matchers.candidates import stored_candidate_mask
 from matchers.estimators import DRAW_METHODS
 from matchers.protocol import GT_INLIER_THRESHOLD, RATIO_THRESHOLD
-from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, PAPER_PROTOCOL, WIDE_PROTOCOL, PrunerMatcher
+from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, PAPER_PROTOCOL, WIDE_PROTOCOL, PrunerMatcher, Pruned
 
 from . import metrics
 from .data import CANDIDATES, candidate_mask, check_candidates, pair_quantities, read_pairs
@@ -85,14 +85,25 @@ def load_model(name: str, weights: str | Path | None = None, candidates: str = "
     return pruner(name, weights, candidates).net
 
 
-def predict(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch.Tensor]) -> dict:
-    """The matcher's decision on one pair (N, 4) with its side ``quantities`` (N,): inlier ``mask``, ê and the
-    network's ``scores`` (larger = more likely an inlier) for the non-RANSAC decomposition, the decision's
-    ``confidence`` (the order PROSAC samples in)."""
-    pruned = model.prune(torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None],
-                         {k: v[None] for k, v in quantities.items()})
-    return {"mask": pruned.inliers[0].cpu().numpy(), "E": pruned.outputs["essential"][0].double().cpu().numpy(),
-            "scores": pruned.score[0].double().cpu().numpy(), "confidence": pruned.confidence[0].double().cpu().numpy()}
+def prune_pair(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch.Tensor]) -> Pruned:
+    """The matcher's :class:`~matchers.pruner.Pruned` on one pair (N, 4) with its side ``quantities`` (N,)."""
+    return model.prune(torch.from_numpy(np.ascontiguousarray(xs, np.float32))[None, None],
+                       {k: v[None] for k, v in quantities.items()})
+
+
+def prediction(pruned: Pruned, mask: torch.Tensor | None = None, confidence: torch.Tensor | None = None) -> dict:
+    """One pair's decision as the rows score it: inlier ``mask``, ê and the network's ``scores`` (larger = more
+    likely an inlier) for the non-RANSAC decomposition, the decision's ``confidence`` (the order PROSAC samples in);
+    ``mask`` and ``confidence`` (1, N) replace the pruned ones when given (another cut on the same outputs)."""
+    mask = pruned.inliers if mask is None else mask
+    confidence = pruned.confidence if confidence is None else confidence
+    return {"mask": mask[0].cpu().numpy(), "E": pruned.outputs["essential"][0].double().cpu().numpy(),
+            "scores": pruned.score[0].double().cpu().numpy(), "confidence": confidence[0].double().cpu().numpy()}
+
+
+def unpruned(p: dict, idx: np.ndarray) -> dict:
+    """The decision on a pair whose candidates ``idx`` are too few for the network: all kept, in ratio order."""
+    return {"mask": np.ones(len(idx), bool), "E": None, "confidence": -p["ratios"].reshape(-1)[idx]}
 
 
 def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
@@ -115,9 +126,9 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
         xs, ys = xs_all[idx], ys_all[idx]
         dR, dt = p["Rs"].reshape(3, 3), p["ts"].reshape(3)
         if len(xs) >= model.net.min_points:
-            pr = predict(model, xs, pair_quantities(p, idx))
+            pr = prediction(prune_pair(model, xs, pair_quantities(p, idx)))
         else:
-            pr = {"mask": np.ones(len(xs), bool), "E": None, "confidence": -p["ratios"].reshape(-1)[idx]}
+            pr = unpruned(p, idx)
         if candidates == "union":
             pr["mask"] = pr["mask"] | candidate_mask(p, "ratio-mutual")[idx]
         rows.append(_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates in ("ratio-mutual", "wide"),

@@ -128,8 +128,8 @@ def validate(net, name: str, pairs: list[dict], max_corr: int | None, ransac: bo
              draws: int = 1) -> dict:
     """mAP without RANSAC (the released criterion), with ``estimator``'s pose when ``ransac``, and P/R/F on the
     validation pairs; the estimated pose's metrics keep the ``_ransac`` suffix whichever estimator fits it. With
-    ``draws`` > 1 (RANSAC only) ``mAP5_ransac`` and ``mAP20_ransac`` are the means over that many RANSAC draws a
-    pair (:func:`matchers.training.evaluate.pose_draws`)."""
+    ``draws`` > 1 (RANSAC or PROSAC) ``mAP5_ransac`` and ``mAP20_ransac`` are the means over that many draws a pair
+    of the estimator (:func:`matchers.training.evaluate.pose_draws`)."""
     was = net.training
     net.eval()
     dev = next(net.parameters()).device
