@@ -9,8 +9,9 @@ post-step); without RANSAC the pose is recovered from its ê on the corresponden
 decisions (``matchers.lecot``); ``@CUT`` after a name (``lecot:logit@1``, ``oanet@2``) sets the cut on the
 network's logit (LeCoT's ``logit_threshold``, OANet's and CNe's ``inlier_threshold``). ``--candidates ratio-mutual``
 feeds the networks only the correspondences hloc's NN-ratio (0.8, mutual) keeps, as the localization configs'
-pre-filter does (``data.candidate_mask``: it needs a dump with ``ratios1``); recall is still counted against every ground-truth inlier of the 1-NN set, and a pair
-with fewer candidates than the network accepts keeps them all (the matcher's ``small_input: nn``).
+pre-filter does (``data.candidate_mask``: it needs a dump with ``ratios1``); recall is still counted against every
+ground-truth inlier of the 1-NN set, and a pair with fewer candidates than the network accepts keeps them all (the
+matcher's ``small_input: nn``).
 ``--candidates union`` runs the networks on every 1-NN match and also keeps the NN-ratio (0.8, mutual) matches
 whatever they decide (measured, not a matcher option: ``docs/results.md``). ``--estimator prosac|magsac``
 fits the poses with OpenCV USAC instead of RANSAC (:mod:`matchers.estimators`); ``--oracle`` adds the estimator on
