@@ -10,6 +10,7 @@ from .pruner import PRUNER_CONF, PrunerMatcher, checked_sides
 
 
 DECISIONS = ("residual", "logit", "residual_or_logit")
+PROSAC_ORDERS = ("decision", "mean")
 
 
 class LeCoT(PrunerMatcher):
@@ -23,15 +24,22 @@ class LeCoT(PrunerMatcher):
       the NN-ratio candidates on held-out KITTI-2 (``docs/results.md``, ``--only kitti2-pose`` and ``kitti2-night``).
 
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
+
+    ``prosac_order``, the order the PROSAC post-step samples the kept candidates in: ``decision``, the decision's
+    confidence, or ``mean``, the mean of the two rules' scores, so a candidate near ê *and* trusted by the network
+    comes first (``matchers/weights/lecot.md``, fourteenth session).
     """
 
     default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit",
-                    "logit_threshold": 0.0}
+                    "logit_threshold": 0.0, "prosac_order": "decision"}
     weights_name = "lecot"
 
     def _init(self, conf):
         if conf["decision"] not in DECISIONS:
             raise ConfigError(f"lecot.decision must be one of {', '.join(DECISIONS)}, got {conf['decision']!r}")
+        if conf["prosac_order"] not in PROSAC_ORDERS:
+            raise ConfigError(f"lecot.prosac_order must be one of {', '.join(PROSAC_ORDERS)}, "
+                              f"got {conf['prosac_order']!r}")
         super()._init(conf)
 
     def build_net(self, conf, side_channels):
@@ -40,18 +48,27 @@ class LeCoT(PrunerMatcher):
     def load_net(self, path, conf, side_channels):
         return checked_sides(LeCoTNet.load_official(path), side_channels, path)
 
-    def decide(self, out):
+    def _rules(self, out):
+        """(kept, score) of the residual rule and of the logit rule, each score 0.5 at its threshold."""
         thr = self.conf["inlier_threshold"]
         residuals = out["residuals"].float()
-        by_residual, residual_score = residuals < thr, thr / (thr + residuals)
-        if self.conf["decision"] == "residual":
-            return by_residual, residual_score
         logits = out["logits"][1].float()
         cut = float(self.conf["logit_threshold"])
-        by_logit, logit_score = logits > cut, torch.sigmoid(logits - cut)
+        return (residuals < thr, thr / (thr + residuals)), (logits > cut, torch.sigmoid(logits - cut))
+
+    def decide(self, out):
+        (by_residual, residual_score), (by_logit, logit_score) = self._rules(out)
+        if self.conf["decision"] == "residual":
+            return by_residual, residual_score
         if self.conf["decision"] == "logit":
             return by_logit, logit_score
         return by_residual | by_logit, torch.maximum(residual_score, logit_score)
+
+    def order(self, out, confidence):
+        if self.conf["prosac_order"] == "decision":
+            return confidence
+        (_, residual_score), (_, logit_score) = self._rules(out)
+        return (residual_score + logit_score) / 2
 
     def score(self, out):
         """Minus the epipolar residual to ê: LeCoT's test ranks by the smallest residuals."""

@@ -37,7 +37,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 POST_STEPS = ("opencv", "pycolmap", "prosac", "magsac")
 """The estimators of the optional post-step (``ransac``, :mod:`matchers.estimators`): ``opencv`` is OpenCV's RANSAC;
-``prosac`` samples the kept matches in the order of the decision's confidence."""
+``prosac`` samples the kept matches in the matcher's order (:attr:`Pruned.order`)."""
 
 PRUNER_CONF = {
     "weights": "bundled",
@@ -138,7 +138,7 @@ WIDE_PROTOCOL = {"ratio_threshold": WIDE_RATIO_THRESHOLD, "do_mutual_check": Fal
 """The wide candidates: every 1-NN match up to the loose ratio, for a network that sees side information."""
 
 WIDE_POST_STEP = {"ransac": "prosac", "min_matches": 0}
-"""What the wide-candidate presets add after the network: PROSAC in the order of the decision's confidence. No
+"""What the wide-candidate presets add after the network: PROSAC in the matcher's order (:attr:`Pruned.order`). No
 ``min_matches`` floor: chosen against PROSAC with COLMAP's 15-match floor on the embedded scene, fountain-P11,
 Herz-Jesus-P8 and KITTI-2, where the floor left queries without a pose (``docs/results.md``, "… wide
 candidates")."""
@@ -185,6 +185,9 @@ class Pruned:
     score: torch.Tensor
     """float32: the network's own inlier score, larger = more likely an inlier (OANet's protocol ranks the
     correspondences by it to recover the pose from ê without RANSAC)."""
+    order: torch.Tensor
+    """float32: the order the PROSAC post-step samples the kept correspondences in, larger first: the confidence
+    unless the matcher ranks otherwise (:meth:`PrunerMatcher.order`)."""
     outputs: dict
     """The network's outputs (``essential`` ê (B, 3, 3), ``logits``, LeCoT's ``residuals`` and ``indices``)."""
 
@@ -251,6 +254,11 @@ class PrunerMatcher(BaseModel):
         """The network's own inlier score (B, N), larger = more likely an inlier (:attr:`Pruned.score`)."""
         raise NotImplementedError
 
+    def order(self, out: dict, confidence: torch.Tensor) -> torch.Tensor:
+        """The order (B, N) PROSAC samples the kept correspondences in, larger first (:attr:`Pruned.order`):
+        the decision's ``confidence``."""
+        return confidence
+
     def given(self, candidates: Candidates) -> torch.Tensor:
         """Which candidates (B, N0) this pruner is given: hloc's rule under its ratio threshold and mutual check."""
         return candidate_mask(candidates, self.conf["ratio_threshold"], None, self.conf["do_mutual_check"])
@@ -269,24 +277,25 @@ class PrunerMatcher(BaseModel):
         with torch.autocast(xs.device.type, dtype=torch.bfloat16, enabled=self.conf["amp"]):
             out = self.net(**inputs)
         inliers, confidence = self.decide(out)
+        order = self.order(out, confidence).float()
         if self.conf["ransac"]:
-            inliers = torch.stack([self._ransac(xs[g, 0], inlier, confidence[g]) for g, inlier in enumerate(inliers)])
+            inliers = torch.stack([self._ransac(xs[g, 0], inlier, order[g]) for g, inlier in enumerate(inliers)])
         inliers = self.enough(inliers)
-        return Pruned(inliers, confidence.float(), self.score(out).float(), out)
+        return Pruned(inliers, confidence.float(), self.score(out).float(), order, out)
 
     def enough(self, keep: torch.Tensor) -> torch.Tensor:
         """``keep`` (B, N) with the rows that keep fewer than ``min_matches`` emptied."""
         return keep & (keep.sum(1, keepdim=True) >= self.conf["min_matches"])
 
-    def _ransac(self, xs: torch.Tensor, inlier: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+    def _ransac(self, xs: torch.Tensor, inlier: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
         """The inliers of an essential-matrix estimator among ``inlier`` (fewer than 5 are kept as they are);
-        ``prosac`` samples them in the order of their ``confidence``."""
+        ``prosac`` samples them in their ``order``, larger first."""
         if inlier.sum() < 5:
             return inlier
         sel = torch.nonzero(inlier).squeeze(1)
         pts = xs[sel].double().cpu().numpy()
         ok = ransac_filter(pts[:, :2], pts[:, 2:], self.conf["ransac"], self.conf["ransac_threshold"],
-                           confidence[sel].float().cpu().numpy())
+                           order[sel].float().cpu().numpy())
         kept = torch.zeros_like(inlier)
         kept[sel[torch.from_numpy(ok).to(sel.device)]] = True
         return kept

@@ -289,6 +289,45 @@ def test_the_logit_cut_decides_and_centres_the_confidence(name, key):
         assert (confidence[keep] > 0.5).all() and (confidence[~keep] <= 0.5).all()
 
 
+def test_lecot_prosac_order_is_its_decision_or_the_mean_of_its_two_rules_scores():
+    """``prosac_order`` changes the order PROSAC samples in, never what LeCoT keeps or the confidence it writes."""
+    logits = torch.tensor([[-3.0, -0.2, 0.4, 0.9, 1.1, 2.5]])
+    residuals = torch.tensor([[1e-6, 5e-5, 2e-4, 1e-3, 1e-5, 3e-4]])
+    out = {"logits": [logits, logits], "residuals": residuals}
+    residual_score, logit_score = 1e-4 / (1e-4 + residuals), torch.sigmoid(logits)
+    decided = {}
+    for order in ("decision", "mean"):
+        model = matchers.get("lecot")({"weights": "random", "prosac_order": order})
+        decided[order] = model.decide(out)
+        expected = decided[order][1] if order == "decision" else (residual_score + logit_score) / 2
+        torch.testing.assert_close(model.order(out, decided[order][1]), expected)
+    assert all((a == b).all() for a, b in zip(decided["decision"], decided["mean"]))
+    with pytest.raises(ConfigError, match="prosac_order"):
+        matchers.get("lecot")({"weights": "random", "prosac_order": "ratio"})
+
+
+@pytest.mark.parametrize("order", ["decision", "mean"])
+def test_the_prosac_post_step_samples_in_the_matchers_order(order, monkeypatch):
+    import matchers.pruner as pruner_module
+    seen = {}
+
+    def filter_(x0, x1, method, threshold, confidence):
+        seen["method"], seen["confidence"] = method, confidence
+        return np.ones(len(x0), bool)
+
+    monkeypatch.setattr(pruner_module, "ransac_filter", filter_)
+    torch.manual_seed(0)
+    model = matchers.get("lecot")({"weights": "random", **PAPER_PROTOCOL, "ransac": "prosac", "decision": "logit",
+                                   "logit_threshold": -10.0, "prosac_order": order}).eval()
+    pruned = model.prune(torch.rand(1, 1, 64, 4) * 2 - 1)
+    assert seen["method"] == "prosac" and pruned.inliers.all()
+    np.testing.assert_array_equal(seen["confidence"], pruned.order[0].numpy())
+    if order == "decision":
+        torch.testing.assert_close(pruned.order, pruned.confidence)
+    else:
+        assert not torch.equal(pruned.order, pruned.confidence)
+
+
 def test_matches_of_other_weights_are_never_reused(tmp_path):
     """The matches file's tag and provenance carry a digest of the weights, so replacing a checkpoint (or an
     updated bundled file) gives new matches, not the old ones."""

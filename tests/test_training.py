@@ -474,3 +474,31 @@ def test_format_1_dumps_stay_readable_and_are_told_apart(tmp_path):
         tdata.write_pairs(old, tdump.geometric_pairs(1, np.random.default_rng(1), n_corr=64), start=2,
                           attrs={"dump_format": tdata.DUMP_FORMAT})
 
+
+
+def test_evaluate_and_cut_sweep_set_a_conf_value_and_name_it(tiny_dump, capsys):
+    """``--set prosac_order=…`` reaches the matcher in both tools (their PROSAC rows agree), names the rows, and a
+    key no model has, or one the evaluator fixes, is refused by name."""
+    from matchers.training import cut_sweep
+    from matchers.training import evaluate as tev
+    args = ["--data", str(tiny_dump), "--max-pairs", "3", "--threads", "1"]
+    rows = {}
+    for order in ("decision", "mean"):
+        assert tev.main(["--model", "lecot:residual_or_logit", "oanet", "--no-baselines", "--estimator", "prosac",
+                         "--set", f"prosac_order={order}", *args]) == 0
+        out = capsys.readouterr().out
+        names = [r.split("|")[1].strip() for r in out.splitlines() if r.startswith(("| lecot", "| oanet"))]
+        assert names == [f"lecot:residual_or_logit [prosac_order={order}]", "oanet"]
+        rows[order] = next(r.split("|") for r in out.splitlines() if r.startswith("| lecot"))
+        assert cut_sweep.main(["--model", "lecot:residual_or_logit", "--cuts", "0", "--draws", "1", "--candidates",
+                               "nn", "--estimator", "prosac", "--set", f"prosac_order={order}", *args]) == 0
+        out = capsys.readouterr().out
+        assert f"| lecot:residual_or_logit [prosac_order={order}], cut |" in out
+        swept = next(r.split("|") for r in out.splitlines() if r.startswith("| 0 |"))
+        assert [rows[order][2], rows[order][3], rows[order][5]] == [swept[2], swept[3], swept[8]]
+    assert rows["decision"][2:4] == rows["mean"][2:4]  # the order changes the pose, not what is kept
+    for bad, says in (("prosac_order", "KEY=VALUE"), ("inlier_threshold=1", "no conf key of"),
+                      ("ransac=prosac", "fixed by the evaluator")):
+        with pytest.raises(SystemExit):
+            tev.main(["--model", "NN" if "inlier" in bad else "lecot", "--set", bad, *args])
+        assert says in capsys.readouterr().err

@@ -28,7 +28,7 @@ from matchers.protocol import GT_INLIER_THRESHOLD
 from . import metrics
 from .data import candidate_mask, pair_quantities
 from .evaluate import (CUT_KEYS, ESTIMATOR_LABELS, _load_pairs, _row, evaluate_baseline, parse_model_spec,
-                       prediction, prune_pair, pruner, unpruned)
+                       parse_sets, prediction, prune_pair, pruner, unpruned)
 
 SWEEP_CANDIDATES = ("nn", "wide", "ratio-mutual")
 NN_RATIO = "NN-ratio"
@@ -56,7 +56,8 @@ def sweep(matcher, name: str, pairs: list[dict], cuts, candidates: str = "wide",
                     pr = unpruned(p, idx)
                 else:
                     matcher.conf[key] = cut
-                    pr = prediction(pruned, *matcher.decide(pruned.outputs))
+                    mask, confidence = matcher.decide(pruned.outputs)
+                    pr = prediction(pruned, mask, matcher.order(pruned.outputs, confidence))
                 rows[cut].append(_row(pr, xs, ys, ys_all, dR, dt, ransac=True, relative=candidates != "nn",
                                       estimator=estimator, draws=draws))
                 kept[cut].append(float(pr["mask"].sum()))
@@ -110,12 +111,16 @@ def main(argv=None) -> int:
                    help="the pose estimator: RANSAC, or PROSAC in the order of the decision's confidence")
     p.add_argument("--max-pairs", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a conf value of the matcher, e.g. prosac_order=decision (evaluate --set)")
     a = p.parse_args(argv)
     if a.draws < 1:
         p.error(f"--draws {a.draws}: a whole number >= 1")
     if a.threads:
         torch.set_num_threads(a.threads)
     if a.model == NN_RATIO:
+        if a.set:
+            p.error("--set: a matcher conf value, not for --model NN-ratio")
         pairs = _load_pairs(a.data, a.max_pairs, "nn" if a.no_mutual else "ratio-mutual")
         spec = NN_RATIO + ("" if a.no_mutual else ", mutual")
         print(sweep_table(sweep_ratio(pairs, a.cuts, not a.no_mutual, a.draws, a.estimator), spec, len(pairs),
@@ -125,6 +130,7 @@ def main(argv=None) -> int:
         p.error("--no-mutual: only with --model NN-ratio")
     try:
         name, decision, cut = parse_model_spec(a.model)
+        sets = parse_sets(a.set, [a.model])
     except ValueError as e:
         p.error(str(e))
     if cut is not None:
@@ -135,11 +141,14 @@ def main(argv=None) -> int:
         p.error("--model lecot: the paper's residual rule has no logit cut; "
                 "sweep lecot:logit or lecot:residual_or_logit")
     pairs = _load_pairs(a.data, a.max_pairs, a.candidates)
-    matcher = pruner(name, a.weights, a.candidates, decision)
+    if set(sets) & {CUT_KEYS[name]}:
+        p.error(f"--set {CUT_KEYS[name]}: give the cuts with --cuts")
+    matcher = pruner(name, a.weights, a.candidates, decision, sets=sets)
     t0 = time.time()
     results = sweep(matcher, name, pairs, a.cuts, a.candidates, a.draws, a.estimator)
-    print(f"{a.model} ({a.weights or 'bundled'}): {time.time() - t0:.1f} s", file=sys.stderr)
-    print(sweep_table(results, a.model, len(pairs), a.draws, estimator=a.estimator))
+    spec = a.model + "".join(f" [{k}={v}]" for k, v in sets.items())
+    print(f"{spec} ({a.weights or 'bundled'}): {time.time() - t0:.1f} s", file=sys.stderr)
+    print(sweep_table(results, spec, len(pairs), a.draws, estimator=a.estimator))
     return 0
 
 

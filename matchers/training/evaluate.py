@@ -31,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import yaml
 
 import matchers
 from matchers.candidates import stored_candidate_mask
@@ -48,10 +49,10 @@ candidates (the candidates themselves are the dump's, chosen by :func:`candidate
 
 
 def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
-           decision: str = "residual", cut: float | None = None) -> PrunerMatcher:
+           decision: str = "residual", cut: float | None = None, sets: dict | None = None) -> PrunerMatcher:
     """The registered matcher ``name`` with ``weights`` (default: the bundled file selected for ``candidates``),
     deciding by LeCoT's ``decision`` (the paper's ``residual`` by default) and, if given, the logit ``cut``
-    (``CUT_KEYS``), without the RANSAC post-step."""
+    (``CUT_KEYS``), without the RANSAC post-step; ``sets`` are conf values (``--set``) for the keys it has."""
     if name not in MODELS:
         raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
     if name != "lecot" and decision != "residual":
@@ -61,7 +62,34 @@ def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
         conf["decision"] = decision
     if cut is not None:
         conf[CUT_KEYS[name]] = cut
+    conf.update(own_sets(name, sets))
     return matchers.get(name)(conf).eval()
+
+
+FIXED_BY_THE_EVALUATOR = ("weights", "ratio_threshold", "do_mutual_check", "ransac")
+"""Conf keys ``--set`` may not change: ``--weights``, ``--candidates`` and ``--estimator`` say them."""
+
+
+def parse_sets(assignments: list[str], models: list[str]) -> dict:
+    """The ``--set KEY=VALUE`` conf values (YAML scalars) for the matchers of ``models``; a ValueError names an
+    assignment without '=', a key the evaluator fixes, or one that none of ``models`` has."""
+    sets = {}
+    for text in assignments:
+        key, eq, value = text.partition("=")
+        if not eq or not key:
+            raise ValueError(f"--set {text}: write KEY=VALUE, e.g. prosac_order=decision")
+        if key in FIXED_BY_THE_EVALUATOR:
+            raise ValueError(f"--set {key}: fixed by the evaluator (--weights, --candidates, --estimator)")
+        networks = {parse_model_spec(spec)[0] for spec in models}
+        if not any(key in matchers.get(n).default_conf for n in networks if n in MODELS):
+            raise ValueError(f"--set {key}: no conf key of {', '.join(sorted(networks)) or 'the models'}")
+        sets[key] = yaml.safe_load(value)
+    return sets
+
+
+def own_sets(name: str, sets: dict | None) -> dict:
+    """The entries of ``sets`` that matcher ``name``'s conf has."""
+    return {k: v for k, v in (sets or {}).items() if k in matchers.get(name).default_conf}
 
 
 def parse_model_spec(spec: str) -> tuple[str, str, float | None]:
@@ -92,14 +120,15 @@ def prune_pair(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch
                        {k: v[None] for k, v in quantities.items()})
 
 
-def prediction(pruned: Pruned, mask: torch.Tensor | None = None, confidence: torch.Tensor | None = None) -> dict:
+def prediction(pruned: Pruned, mask: torch.Tensor | None = None, order: torch.Tensor | None = None) -> dict:
     """One pair's decision as the rows score it: inlier ``mask``, ê and the network's ``scores`` (larger = more
-    likely an inlier) for the non-RANSAC decomposition, the decision's ``confidence`` (the order PROSAC samples in);
-    ``mask`` and ``confidence`` (1, N) replace the pruned ones when given (another cut on the same outputs)."""
+    likely an inlier) for the non-RANSAC decomposition, and the matcher's ``order`` (:attr:`Pruned.order`, which
+    PROSAC samples in, under the key ``confidence``); ``mask`` and ``order`` (1, N) replace the pruned ones when
+    given (another cut on the same outputs)."""
     mask = pruned.inliers if mask is None else mask
-    confidence = pruned.confidence if confidence is None else confidence
+    order = pruned.order if order is None else order
     return {"mask": mask[0].cpu().numpy(), "E": pruned.outputs["essential"][0].double().cpu().numpy(),
-            "scores": pruned.score[0].double().cpu().numpy(), "confidence": confidence[0].double().cpu().numpy()}
+            "scores": pruned.score[0].double().cpu().numpy(), "confidence": order[0].double().cpu().numpy()}
 
 
 def unpruned(p: dict, idx: np.ndarray) -> dict:
@@ -352,21 +381,25 @@ def main(argv=None) -> int:
                         "over the draws")
     p.add_argument("--candidate-recall", action="store_true",
                    help="also print the share of the GT-consistent 1-NN matches each kind of candidates contains")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a matcher conf value for every --model whose conf has KEY, e.g. prosac_order=decision "
+                        "(named in its rows)")
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
-    for spec in a.model:
-        try:
+    try:
+        for spec in a.model:
             parse_model_spec(spec)
-        except ValueError as e:
-            p.error(str(e))
+        sets = parse_sets(a.set, a.model)
+    except ValueError as e:
+        p.error(str(e))
     if a.draws < 1 or (a.draws > 1 and (a.estimator not in DRAW_METHODS or a.no_ransac)):
         p.error(f"--draws {a.draws}: a whole number >= 1, above 1 only with --estimator {' or '.join(DRAW_METHODS)}")
-    jobs = [(name, a.weights[i] if a.weights else None) for i, name in enumerate(a.model)]
+    jobs = [(name, a.weights[i] if a.weights else None, sets) for i, name in enumerate(a.model)]
     if not a.no_baselines:
-        jobs += [(baseline, None) for baseline in BASELINES]
+        jobs += [(baseline, None, None) for baseline in BASELINES]
     if a.oracle:
-        jobs.append((ORACLE, None))
+        jobs.append((ORACLE, None, None))
     spec = (str(a.data), a.max_pairs, a.seed, not a.no_ransac, a.threads, a.candidates, a.estimator, a.draws)
     if a.workers > 1:
         import multiprocessing as mp
@@ -407,7 +440,7 @@ def baseline_label(name: str, estimator: str = "ransac") -> str:
 def _run_job(job, spec):
     """One method (network, baseline or oracle) on the dump; returns (name, summary) or None if its weights are
     absent (or, for the mutual NN-ratio baseline, the dump's reverse ratios)."""
-    (name, weights), (data, max_pairs, seed, ransac, threads, candidates, estimator, draws) = job, spec
+    (name, weights, sets), (data, max_pairs, seed, ransac, threads, candidates, estimator, draws) = job, spec
     if threads:
         torch.set_num_threads(threads)
     fixed = name in BASELINES or name == ORACLE
@@ -431,7 +464,7 @@ def _run_job(job, spec):
     else:
         model, decision, cut = parse_model_spec(name)
         try:
-            matcher = pruner(model, weights, candidates, decision, cut)
+            matcher = pruner(model, weights, candidates, decision, cut, sets)
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
@@ -441,6 +474,9 @@ def _run_job(job, spec):
             name = f"{name} on {NN_RATIO_MUTUAL} candidates"
         elif candidates == "union":
             name = f"{name} ∪ {NN_RATIO_MUTUAL}"
+        own = own_sets(model, sets)
+        if own:
+            name += " [" + ", ".join(f"{k}={v}" for k, v in own.items()) + "]"
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
     return label, metrics.summarize(rows)
