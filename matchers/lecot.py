@@ -25,9 +25,10 @@ class LeCoT(PrunerMatcher):
 
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
 
-    ``prosac_order``, the order the PROSAC post-step samples the kept candidates in: ``decision``, the decision's
-    confidence, or ``mean``, the mean of the two rules' scores, so a candidate near ê *and* trusted by the network
-    comes first (``matchers/weights/lecot.md``, fourteenth session).
+    ``prosac_order``, the order the PROSAC post-step samples the kept candidates in: ``decision`` (default), the
+    decision's confidence, or ``mean``, the mean of the two rules' scores, so a candidate near ê *and* trusted by
+    the network comes first. ``mean`` scores higher in relative pose on hard20 and KITTI-2 and localized fewer
+    night queries within (0.25 m, 2°) on the embedded scene and KITTI-2, so it is not the default (``matchers/weights/lecot.md``, fourteenth session).
     """
 
     default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit",

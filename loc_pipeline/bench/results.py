@@ -119,16 +119,25 @@ def cut_args(name: str) -> tuple[str, ...]:
             "--set", f"matcher.{CUT_KEYS[name]}={cut:g}")
 
 
+MEAN_ORDER = ("--set", "matcher.prosac_order=mean")
+"""LeCoT's PROSAC post-step in the order of the mean of its two rules' scores instead of its decision's confidence
+(``matchers.lecot``): ahead in relative pose, behind at night within (0.25 m, 2°) on the embedded scene and KITTI-2,
+so not the default."""
+
+
 def wide_rows(name: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
     """Pruner ``name``'s localization rows on the wide candidates: without the post-step, with PROSAC (the default),
     with PROSAC and COLMAP's 15-match floor per pair (``min_matches``), with OpenCV's RANSAC as the post-step
-    instead, and with PROSAC after the logit cut of ``RANSAC_CUTS``."""
+    instead, and with PROSAC after the logit cut of ``RANSAC_CUTS``; LeCoT also with PROSAC in ``MEAN_ORDER``."""
     plain = ("--matcher", name)
-    return ((f"{name} without its post-step", (*plain, *NO_POST_STEP)),
+    rows = ((f"{name} without its post-step", (*plain, *NO_POST_STEP)),
             (f"{name} (the default: PROSAC post-step)", plain),
             (f"{name}, PROSAC and at least 15 matches a pair", (*plain, *FLOOR_15)),
             (f"{name}, RANSAC post-step", (*plain, *RANSAC_POST_STEP)),
             (f"{name}, logit > {RANSAC_CUTS[name][1]:g}, PROSAC post-step", (*plain, *cut_args(name))))
+    if name == "lecot":
+        rows += ((f"{name}, PROSAC in the mean order", (*plain, *MEAN_ORDER)),)
+    return rows
 
 
 WIDE_LOCALIZATION = (("NN-ratio", ()), *wide_rows("lecot"), *wide_rows("oanet"), *wide_rows("cne"),
@@ -147,7 +156,8 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
     """The headroom table's rows on one dump: every pruner on both candidate kinds with RANSAC and PROSAC, the
     baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators; the
     wide rows are also scored over ten draws a pair of either estimator (``--draws``); on the wide candidates the
-    networks decide both with their default cut at 0 and with the cuts of ``RANSAC_CUTS``."""
+    networks decide both with their default cut at 0 and with the cuts of ``RANSAC_CUTS``, and LeCoT's default
+    also with PROSAC in its mean order."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
     cuts = tuple(cut_spec(name) for name in PRUNERS)
     steps = [evaluate(f"{kind} {est}", data, nets + (cuts if kind == "wide" else ()), "--candidates", kind,
@@ -155,6 +165,8 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
                       *(("--candidate-recall",) if kind == "wide" and est == "ransac" else ()),
                       *(("--draws", "10") if kind == "wide" else ()))
              for kind in ("ratio-mutual", "wide") for est in ("ransac", "prosac")]
+    steps.append(evaluate("wide prosac mean order", data, ("lecot:residual_or_logit",), "--candidates", "wide",
+                          "--no-baselines", "--estimator", "prosac", "--draws", "10", "--set", "prosac_order=mean"))
     ngransac = ("cne", "cne")
     weights = ("--weights", "ngransac-rs-r1.00", "ngransac-rs-r0.80")
     for est in ("ransac", "prosac"):
@@ -172,9 +184,10 @@ SWEEPS = (("lecot:logit", SWEEP_CUTS), ("lecot:residual_or_logit", ("0", "0.5", 
 the reference's own knob, NN-ratio's ratio threshold (with the mutual check)."""
 
 
-PROSAC_SWEEPS = (("lecot:logit", ("-0.5", "0", "0.5", "1", "2")), ("lecot:residual_or_logit", ("0", "1")),
-                 ("oanet", ("-0.5", "0", "0.5", "1", "2")))
-"""The same sweeps with PROSAC, the presets' post-step, around the cuts RANSAC prefers."""
+PROSAC_SWEEPS = (("lecot:logit", ("-2", "-1.5", "-1", "-0.5", "0", "0.5", "1", "2")),
+                 ("lecot:residual_or_logit", ("-2", "-1.5", "-1", "-0.5", "0", "1")),
+                 ("oanet", ("-2", "-1.5", "-1", "-0.5", "0", "0.5", "1", "2")))
+"""The same sweeps with PROSAC, the presets' post-step, around the cuts RANSAC prefers and below 0."""
 
 
 def sweep_steps(data: str) -> tuple[Step, ...]:
@@ -215,7 +228,7 @@ def sections() -> list[Section]:
             for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 85, needs=("../shared/data/strecha",)),
         Section("kitti2-night-wide", "KITTI-2 with night-like queries, wide candidates", tuple(
             localize(key, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *args)
-            for key, args in WIDE_LOCALIZATION[:6]), tables.render_matcher_rows, 95,
+            for key, args in (("NN-ratio", ()), *wide_rows("lecot"))), tables.render_matcher_rows, 95,
             needs=("../shared/data/train/kitti-2",)),
         Section("embedded-wide", "The embedded scene, wide candidates", tuple(
             localize(key, "synthetic-4096", *args) for key, args in WIDE_LOCALIZATION),

@@ -108,11 +108,11 @@ def main(argv=None) -> int:
     p.add_argument("--cuts", type=float, nargs="+", required=True, help="the cuts on the network's logit")
     p.add_argument("--draws", type=int, default=10, help="draws a pair of the estimator (evaluate --draws)")
     p.add_argument("--estimator", choices=DRAW_METHODS, default="ransac",
-                   help="the pose estimator: RANSAC, or PROSAC in the order of the decision's confidence")
+                   help="the pose estimator: RANSAC, or PROSAC in the matcher's order (Pruned.order)")
     p.add_argument("--max-pairs", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="a conf value of the matcher, e.g. prosac_order=decision (evaluate --set)")
+                   help="a conf value of the matcher, e.g. prosac_order=mean (evaluate --set)")
     a = p.parse_args(argv)
     if a.draws < 1:
         p.error(f"--draws {a.draws}: a whole number >= 1")

@@ -77,7 +77,7 @@ def parse_sets(assignments: list[str], models: list[str]) -> dict:
     for text in assignments:
         key, eq, value = text.partition("=")
         if not eq or not key:
-            raise ValueError(f"--set {text}: write KEY=VALUE, e.g. prosac_order=decision")
+            raise ValueError(f"--set {text}: write KEY=VALUE, e.g. prosac_order=mean")
         if key in FIXED_BY_THE_EVALUATOR:
             raise ValueError(f"--set {key}: fixed by the evaluator (--weights, --candidates, --estimator)")
         networks = {parse_model_spec(spec)[0] for spec in models}
@@ -142,8 +142,8 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC; ``draws`` > 1: :func:`pose_draws`) of one
     matcher (:func:`pruner`), or of a bare network (one being trained, fed the side cues ``side``), which then
     decides as matcher ``name`` with ``decision``. The pose with "RANSAC" is ``estimator``'s
-    (:mod:`matchers.estimators`); ``prosac`` samples the kept matches in the order of the decision's confidence (of
-    their ratio where the set is too small for the network)."""
+    (:mod:`matchers.estimators`); ``prosac`` samples the kept matches in the matcher's order (:attr:`Pruned.order`;
+    their ratio's where the set is too small for the network)."""
     if not isinstance(model, PrunerMatcher):
         conf = {"decision": decision} if name == "lecot" else {}
         model = matchers.get(name).around(model, {**conf, "side": list(side)})
@@ -382,7 +382,7 @@ def main(argv=None) -> int:
     p.add_argument("--candidate-recall", action="store_true",
                    help="also print the share of the GT-consistent 1-NN matches each kind of candidates contains")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="a matcher conf value for every --model whose conf has KEY, e.g. prosac_order=decision "
+                   help="a matcher conf value for every --model whose conf has KEY, e.g. prosac_order=mean "
                         "(named in its rows)")
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
