@@ -25,10 +25,14 @@ class LeCoT(PrunerMatcher):
 
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
 
-    ``prosac_order``, the order the PROSAC post-step samples the kept candidates in: ``decision`` (default), the
-    decision's confidence, or ``mean``, the mean of the two rules' scores, so a candidate near ê *and* trusted by
-    the network comes first. ``mean`` scores higher in relative pose on hard20 and KITTI-2 and localized fewer
-    night queries within (0.25 m, 2°) on the embedded scene and KITTI-2, so it is not the default (``matchers/weights/lecot.md``, fourteenth session).
+    ``prosac_order``, the order the PROSAC post-step samples the kept candidates in (:attr:`Pruned.order`):
+
+    - ``decision`` (default): the confidence above.
+    - ``mean``: the mean of the residual rule's and the logit rule's scores, whatever ``decision`` is (each score
+      0.5 at its ``inlier_threshold`` or ``logit_threshold``), so a candidate near ê *and* trusted by the network
+      comes first. It scores higher in relative pose on hard20 and KITTI-2 but localized fewer night queries within
+      (0.25 m, 2°) on the embedded scene and KITTI-2, so it is not the default (``matchers/weights/lecot.md``,
+      fourteenth session).
     """
 
     default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit",

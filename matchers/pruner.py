@@ -186,8 +186,9 @@ class Pruned:
     """float32: the network's own inlier score, larger = more likely an inlier (OANet's protocol ranks the
     correspondences by it to recover the pose from ê without RANSAC)."""
     order: torch.Tensor
-    """float32: the order the PROSAC post-step samples the kept correspondences in, larger first: the confidence
-    unless the matcher ranks otherwise (:meth:`PrunerMatcher.order`)."""
+    """float32: a priority of each correspondence, larger first, by which a PROSAC post-step (or the evaluator's
+    PROSAC) samples the kept ones; given for every candidate whatever the post-step. The confidence unless the
+    matcher ranks otherwise (:meth:`PrunerMatcher.order`)."""
     outputs: dict
     """The network's outputs (``essential`` ê (B, 3, 3), ``logits``, LeCoT's ``residuals`` and ``indices``)."""
 

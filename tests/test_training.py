@@ -477,8 +477,8 @@ def test_format_1_dumps_stay_readable_and_are_told_apart(tmp_path):
 
 
 def test_evaluate_and_cut_sweep_set_a_conf_value_and_name_it(tiny_dump, capsys):
-    """``--set prosac_order=…`` reaches the matcher in both tools (their PROSAC rows agree), names the rows, and a
-    key no model has, or one the evaluator fixes, is refused by name."""
+    """``--set prosac_order=…`` reaches the matcher in both tools (their PROSAC rows agree) and names the rows; a key
+    no model has, one another option sets or that does nothing here, or one the estimator ignores is refused."""
     from matchers.training import cut_sweep
     from matchers.training import evaluate as tev
     args = ["--data", str(tiny_dump), "--max-pairs", "3", "--threads", "1"]
@@ -497,8 +497,13 @@ def test_evaluate_and_cut_sweep_set_a_conf_value_and_name_it(tiny_dump, capsys):
         swept = next(r.split("|") for r in out.splitlines() if r.startswith("| 0 |"))
         assert [rows[order][2], rows[order][3], rows[order][5]] == [swept[2], swept[3], swept[8]]
     assert rows["decision"][2:4] == rows["mean"][2:4]  # the order changes the pose, not what is kept
-    for bad, says in (("prosac_order", "KEY=VALUE"), ("inlier_threshold=1", "no conf key of"),
-                      ("ransac=prosac", "fixed by the evaluator")):
+    for model, bad, says in (("lecot", "prosac_order", "KEY=VALUE"), ("oanet", "prosac_order=mean", "no conf key of"),
+                             ("lecot", "inlier_threshold=1", "the evaluator takes"),
+                             ("lecot", "matcher.prosac_order=mean", "write prosac_order="),
+                             ("lecot", "ransac=prosac", "the evaluator takes")):
         with pytest.raises(SystemExit):
-            tev.main(["--model", "NN" if "inlier" in bad else "lecot", "--set", bad, *args])
+            tev.main(["--model", model, "--estimator", "prosac", "--set", bad, *args])
         assert says in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # RANSAC has no order to change
+        tev.main(["--model", "lecot", "--set", "prosac_order=mean", *args])
+    assert "only with --estimator prosac" in capsys.readouterr().err

@@ -225,14 +225,14 @@ def sections() -> list[Section]:
             needs=("../shared/data/train/kitti-2",)),
         Section("strecha-night-wide", "Strecha with night-like queries, wide candidates", tuple(
             localize(key, "strecha-night-wide", *STRECHA, "--night-queries", "100", *args)
-            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 85, needs=("../shared/data/strecha",)),
+            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 100, needs=("../shared/data/strecha",)),
         Section("kitti2-night-wide", "KITTI-2 with night-like queries, wide candidates", tuple(
             localize(key, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *args)
-            for key, args in (("NN-ratio", ()), *wide_rows("lecot"))), tables.render_matcher_rows, 95,
+            for key, args in (("NN-ratio", ()), *wide_rows("lecot"))), tables.render_matcher_rows, 115,
             needs=("../shared/data/train/kitti-2",)),
         Section("embedded-wide", "The embedded scene, wide candidates", tuple(
             localize(key, "synthetic-4096", *args) for key, args in WIDE_LOCALIZATION),
-            tables.render_matcher_rows, 85),
+            tables.render_matcher_rows, 95),
         Section("castle-pose", "Relative pose on castle-P19, every pruner and candidates", (
             CASTLE_DUMP,
             evaluate("ratio-mutual", "castle.h5", ("lecot:residual_or_logit", "oanet", "cne", "lecot"),
@@ -270,10 +270,10 @@ def sections() -> list[Section]:
             needs=("../shared/data/train/kitti-2",)),
         Section("headroom", "The headroom above NN-ratio: wide candidates, side information, estimators", (
             HARD20_DUMP, KITTI2_DUMP_V3, *headroom_steps("hard20.h5"), *headroom_steps("kitti2_val_v3.h5")),
-            tables.render_evaluator_rows, 260, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
+            tables.render_evaluator_rows, 270, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
         Section("cuts", "The logit cut of the wide candidates, swept on hard20", (
             HARD20_DUMP, KITTI2_DUMP_V3, *sweep_steps("hard20.h5"), *sweep_steps("kitti2_val_v3.h5")),
-            tables.render_sweeps, 60, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
+            tables.render_sweeps, 75, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
         Section("dumps", "Bundled weights on dumps of the pipeline's features", (
             KITTI2_DUMP_V2,
             evaluate("nn", "kitti2_val_v2.h5", PRUNERS, "--candidates", "nn"),

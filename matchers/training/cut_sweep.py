@@ -130,7 +130,7 @@ def main(argv=None) -> int:
         p.error("--no-mutual: only with --model NN-ratio")
     try:
         name, decision, cut = parse_model_spec(a.model)
-        sets = parse_sets(a.set, [a.model])
+        sets = parse_sets(a.set, [a.model], a.estimator)
     except ValueError as e:
         p.error(str(e))
     if cut is not None:
@@ -141,12 +141,10 @@ def main(argv=None) -> int:
         p.error("--model lecot: the paper's residual rule has no logit cut; "
                 "sweep lecot:logit or lecot:residual_or_logit")
     pairs = _load_pairs(a.data, a.max_pairs, a.candidates)
-    if set(sets) & {CUT_KEYS[name]}:
-        p.error(f"--set {CUT_KEYS[name]}: give the cuts with --cuts")
     matcher = pruner(name, a.weights, a.candidates, decision, sets=sets)
     t0 = time.time()
     results = sweep(matcher, name, pairs, a.cuts, a.candidates, a.draws, a.estimator)
-    spec = a.model + "".join(f" [{k}={v}]" for k, v in sets.items())
+    spec = a.model + (" [" + ", ".join(f"{k}={v}" for k, v in sets.items()) + "]" if sets else "")
     print(f"{spec} ({a.weights or 'bundled'}): {time.time() - t0:.1f} s", file=sys.stderr)
     print(sweep_table(results, spec, len(pairs), a.draws, estimator=a.estimator))
     return 0

@@ -19,7 +19,8 @@ the GT-consistent 1-NN matches and each method's share of the headroom above NN-
 closes; ``--candidate-recall`` prints how many of the GT-consistent 1-NN matches each kind of candidates holds.
 ``--draws K`` scores each pair K times with RANSAC or PROSAC (generator states of their own) and adds mAP as mean ±
 sd over the draws: one estimate per pair is one draw, and a pair near the edge of success flips with any change of its
-input.
+input. ``--set prosac_order=mean`` (``SETTABLE``) gives the networks that have the key that conf value, named in
+their rows.
 """
 from __future__ import annotations
 
@@ -66,23 +67,31 @@ def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
     return matchers.get(name)(conf).eval()
 
 
-FIXED_BY_THE_EVALUATOR = ("weights", "ratio_threshold", "do_mutual_check", "ransac")
-"""Conf keys ``--set`` may not change: ``--weights``, ``--candidates`` and ``--estimator`` say them."""
+SETTABLE = {"prosac_order": ("prosac",), "amp": ()}
+"""The conf keys ``--set`` may give, with the estimators they need (none: any). Every other key is set by another
+option (``--weights``, ``--candidates``, ``--estimator``, ``NAME:DECISION@CUT``) or has no effect on these rows (the
+post-step is off, a set too small for the network is kept as it is)."""
 
 
-def parse_sets(assignments: list[str], models: list[str]) -> dict:
+def parse_sets(assignments: list[str], models: list[str], estimator: str = "ransac") -> dict:
     """The ``--set KEY=VALUE`` conf values (YAML scalars) for the matchers of ``models``; a ValueError names an
-    assignment without '=', a key the evaluator fixes, or one that none of ``models`` has."""
+    assignment without '=', a key not in ``SETTABLE`` or none of ``models`` has, or one ``estimator`` ignores."""
     sets = {}
+    networks = sorted({parse_model_spec(spec)[0] for spec in models})
     for text in assignments:
         key, eq, value = text.partition("=")
         if not eq or not key:
             raise ValueError(f"--set {text}: write KEY=VALUE, e.g. prosac_order=mean")
-        if key in FIXED_BY_THE_EVALUATOR:
-            raise ValueError(f"--set {key}: fixed by the evaluator (--weights, --candidates, --estimator)")
-        networks = {parse_model_spec(spec)[0] for spec in models}
+        bare = key.removeprefix("matcher.")
+        if key not in SETTABLE:
+            hint = f"; write {bare}=…" if bare != key and bare in SETTABLE else ""
+            raise ValueError(f"--set {key}: the evaluator takes {', '.join(SETTABLE)}{hint} (the other conf keys are "
+                             "set by --weights, --candidates, --estimator and NAME:DECISION@CUT, or do nothing here)")
         if not any(key in matchers.get(n).default_conf for n in networks if n in MODELS):
-            raise ValueError(f"--set {key}: no conf key of {', '.join(sorted(networks)) or 'the models'}")
+            raise ValueError(f"--set {key}: no conf key of {', '.join(networks) or 'the models'}")
+        if SETTABLE[key] and estimator not in SETTABLE[key]:
+            raise ValueError(f"--set {key}: only with --estimator {' or '.join(SETTABLE[key])}, "
+                             f"the estimator it changes")
         sets[key] = yaml.safe_load(value)
     return sets
 
@@ -123,17 +132,17 @@ def prune_pair(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch
 def prediction(pruned: Pruned, mask: torch.Tensor | None = None, order: torch.Tensor | None = None) -> dict:
     """One pair's decision as the rows score it: inlier ``mask``, ê and the network's ``scores`` (larger = more
     likely an inlier) for the non-RANSAC decomposition, and the matcher's ``order`` (:attr:`Pruned.order`, which
-    PROSAC samples in, under the key ``confidence``); ``mask`` and ``order`` (1, N) replace the pruned ones when
-    given (another cut on the same outputs)."""
+    PROSAC samples in); ``mask`` and ``order`` (1, N) replace the pruned ones when given (another cut on the same
+    outputs)."""
     mask = pruned.inliers if mask is None else mask
     order = pruned.order if order is None else order
     return {"mask": mask[0].cpu().numpy(), "E": pruned.outputs["essential"][0].double().cpu().numpy(),
-            "scores": pruned.score[0].double().cpu().numpy(), "confidence": order[0].double().cpu().numpy()}
+            "scores": pruned.score[0].double().cpu().numpy(), "order": order[0].double().cpu().numpy()}
 
 
 def unpruned(p: dict, idx: np.ndarray) -> dict:
     """The decision on a pair whose candidates ``idx`` are too few for the network: all kept, in ratio order."""
-    return {"mask": np.ones(len(idx), bool), "E": None, "confidence": -p["ratios"].reshape(-1)[idx]}
+    return {"mask": np.ones(len(idx), bool), "E": None, "order": -p["ratios"].reshape(-1)[idx]}
 
 
 def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
@@ -183,10 +192,10 @@ def _row(pr: dict, xs, ys, ys_all, dR, dt, ransac: bool, relative: bool, estimat
         row.update(err_q_noransac=eq, err_t_noransac=et)
     if ransac:
         eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], dR, dt, mask=pr["mask"], method=estimator,
-                                        confidence=pr["confidence"])
+                                        confidence=pr["order"])
         row.update(err_q_ransac=eq, err_t_ransac=et)
         if draws > 1:
-            row["ransac_draws"] = pose_draws(xs, dR, dt, pr["mask"], draws, estimator, pr["confidence"])
+            row["ransac_draws"] = pose_draws(xs, dR, dt, pr["mask"], draws, estimator, pr["order"])
     return row
 
 
@@ -390,7 +399,7 @@ def main(argv=None) -> int:
     try:
         for spec in a.model:
             parse_model_spec(spec)
-        sets = parse_sets(a.set, a.model)
+        sets = parse_sets(a.set, a.model, "none" if a.no_ransac else a.estimator)
     except ValueError as e:
         p.error(str(e))
     if a.draws < 1 or (a.draws > 1 and (a.estimator not in DRAW_METHODS or a.no_ransac)):
