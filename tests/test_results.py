@@ -12,6 +12,8 @@ from loc_pipeline.bench import results, results_tables
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "results.md"
+RANSAC_DRAWS_HEAD = "| method | mAP5° RANSAC, mean ± sd |"
+"""How the evaluator's table of RANSAC draws begins."""
 
 # The table.md that `python -m loc_pipeline.bench.results --only embedded-nn-ratio` made on 2026-12-17 (AMD EPYC):
 # the embedded scene, NN-ratio, 4096 keypoints, byte for byte.
@@ -155,7 +157,7 @@ def test_a_draws_run_gives_its_rows_and_a_second_table_of_its_draws(tmp_path):
     draws_step = results.Step("nn", (*steps[-1].argv, "--draws", "3"))
     section = results.Section("x", "X", (*steps[:-1], draws_step), results_tables.render_evaluator_rows, 1)
     text = section.render(section, tmp_path, tmp_path)
-    main, draws = text.split(results_tables.DRAWS_HEAD)
+    main, draws = text.split(RANSAC_DRAWS_HEAD)
     assert [line for line in main.splitlines() if line.startswith("| lecot")] == \
         ["| lecot | — | — | — | 90.00 | — | — | — |", "| lecot | — | — | — | 50.00 | — | — | — |"]
     assert draws.startswith(" range | mAP20° RANSAC, mean ± sd | headroom closed (mean) |\n|---|---|---|---|---|\n")
@@ -166,9 +168,9 @@ def test_a_draws_run_gives_its_rows_and_a_second_table_of_its_draws(tmp_path):
     prosac_step = results.Step("prosac", (*steps[-1].argv, "--estimator", "prosac", "--draws", "3"))
     section = results.Section("x", "X", (*steps[:-1], draws_step, prosac_step), results_tables.render_evaluator_rows, 1)
     text = section.render(section, tmp_path, tmp_path)
-    assert "| oanet, PROSAC | — | — | — | 50.00 |" in text.split(results_tables.DRAWS_HEAD)[0]
+    assert "| oanet, PROSAC | — | — | — | 50.00 |" in text.split(RANSAC_DRAWS_HEAD)[0]
     ransac_draws, prosac_draws = text.split("| method | mAP5° PROSAC, mean")
-    assert "| oanet |" not in ransac_draws.split(results_tables.DRAWS_HEAD)[1]
+    assert "| oanet |" not in ransac_draws.split(RANSAC_DRAWS_HEAD)[1]
     assert "| oanet | 60.00 ± 10.00 |" in prosac_draws and "3 PROSAC draws each" in prosac_draws
 
 

@@ -497,6 +497,9 @@ def test_evaluate_and_cut_sweep_set_a_conf_value_and_name_it(tiny_dump, capsys):
         swept = next(r.split("|") for r in out.splitlines() if r.startswith("| 0 |"))
         assert [rows[order][2], rows[order][3], rows[order][5]] == [swept[2], swept[3], swept[8]]
     assert rows["decision"][2:4] == rows["mean"][2:4]  # the order changes the pose, not what is kept
+    assert tev.pruner("lecot", None, "nn", "residual_or_logit", sets={"prosac_order": "mean"}).conf[
+        "prosac_order"] == "mean"
+    assert "prosac_order" not in tev.pruner("oanet", None, "nn", sets={"prosac_order": "mean"}).conf
     for model, bad, says in (("lecot", "prosac_order", "KEY=VALUE"), ("oanet", "prosac_order=mean", "no conf key of"),
                              ("lecot", "inlier_threshold=1", "the evaluator takes"),
                              ("lecot", "matcher.prosac_order=mean", "write prosac_order="),

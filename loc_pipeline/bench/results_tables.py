@@ -143,8 +143,6 @@ def render_pooled_rows(section, raw: Path, runs: Path) -> str:
     return "\n".join(lines)
 
 
-DRAWS_HEAD = "| method | mAP5° RANSAC, mean ± sd |"
-"""How the evaluator's table of RANSAC draws (``--draws``) begins."""
 DRAWS_HEAD_RE = re.compile(r"^\| method \| mAP5° \w+, mean ± sd \|")
 """How the evaluator's table of draws (``--draws``) begins, whichever its estimator."""
 

@@ -28,7 +28,7 @@ from matchers.protocol import GT_INLIER_THRESHOLD
 from . import metrics
 from .data import candidate_mask, pair_quantities
 from .evaluate import (CUT_KEYS, ESTIMATOR_LABELS, _load_pairs, _row, evaluate_baseline, parse_model_spec,
-                       parse_sets, prediction, prune_pair, pruner, unpruned)
+                       parse_sets, prediction, prune_pair, pruner, sets_label, unpruned)
 
 SWEEP_CANDIDATES = ("nn", "wide", "ratio-mutual")
 NN_RATIO = "NN-ratio"
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
     matcher = pruner(name, a.weights, a.candidates, decision, sets=sets)
     t0 = time.time()
     results = sweep(matcher, name, pairs, a.cuts, a.candidates, a.draws, a.estimator)
-    spec = a.model + (" [" + ", ".join(f"{k}={v}" for k, v in sets.items()) + "]" if sets else "")
+    spec = a.model + sets_label(sets)
     print(f"{spec} ({a.weights or 'bundled'}): {time.time() - t0:.1f} s", file=sys.stderr)
     print(sweep_table(results, spec, len(pairs), a.draws, estimator=a.estimator))
     return 0

@@ -101,6 +101,11 @@ def own_sets(name: str, sets: dict | None) -> dict:
     return {k: v for k, v in (sets or {}).items() if k in matchers.get(name).default_conf}
 
 
+def sets_label(sets: dict) -> str:
+    """What a row's name adds for its ``--set`` values, e.g. `` [prosac_order=mean]``; nothing for none."""
+    return " [" + ", ".join(f"{k}={v}" for k, v in sets.items()) + "]" if sets else ""
+
+
 def parse_model_spec(spec: str) -> tuple[str, str, float | None]:
     """(network, LeCoT decision, logit cut or None) of a ``--model`` entry ``NAME[:DECISION][@CUT]``."""
     head, at, cut = spec.partition("@")
@@ -483,9 +488,7 @@ def _run_job(job, spec):
             name = f"{name} on {NN_RATIO_MUTUAL} candidates"
         elif candidates == "union":
             name = f"{name} ∪ {NN_RATIO_MUTUAL}"
-        own = own_sets(model, sets)
-        if own:
-            name += " [" + ", ".join(f"{k}={v}" for k, v in own.items()) + "]"
+        name += sets_label(own_sets(model, sets))
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
     return label, metrics.summarize(rows)

@@ -412,10 +412,10 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--num-corr", type=int, default=None, help="subsample every pair to at most this many")
     p.add_argument("--candidates", choices=sorted(VAL_DECISION), default="nn",
-                   help="train and validate on every 1-NN correspondence (the papers) or only on those passing "
-                        f"ratio {RATIO_THRESHOLD} and the mutual check (what the localization matcher gives a "
-                        "pruner); LeCoT validates with the paper's residual rule on the first and with the "
-                        "matcher's default decision on the second")
+                   help="train and validate on every 1-NN correspondence (the papers), only on those passing "
+                        f"ratio {RATIO_THRESHOLD} and the mutual check (ratio-mutual, the '-ratio' presets') or on "
+                        "the wide candidates (the pruners' default presets); LeCoT validates with the paper's "
+                        "residual rule on the first and with the matcher's default decision on the others")
     p.add_argument("--side", nargs="*", default=[], choices=list(CUES), metavar="CUE",
                    help=f"side cues fed as extra input channels ({', '.join(CUES)}; matchers.side), recorded in "
                         "the checkpoint; --init from weights without them widens the input with zero weights")
