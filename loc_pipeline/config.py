@@ -18,7 +18,7 @@ from typing import Any
 import yaml
 
 import matchers
-from matchers.base import ConfigError, check_numbers, merge_strict
+from matchers.base import ConfigError, check_types, merge_strict
 from matchers.protocol import RATIO_THRESHOLD
 from matchers.pruner import PAPER_PROTOCOL, WIDE_POST_STEP, WIDE_PROTOCOL
 
@@ -196,7 +196,7 @@ def validate(config: dict) -> dict:
     name = matcher.pop("name", DEFAULTS["matcher"]["name"])
     cls = matchers.get(name)
     resolved["matcher"] = {"name": name, **merge_strict(cls.default_conf, matcher, f"matcher ({name})")}
-    check_numbers(resolved["matcher"], cls.default_conf, "matcher")
+    check_types(resolved["matcher"], cls.default_conf, "matcher")
     return resolved
 
 

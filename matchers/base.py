@@ -7,6 +7,7 @@ config file fails loudly instead of being ignored. ``name`` is accepted and igno
 from __future__ import annotations
 
 import copy
+import os
 from abc import ABCMeta, abstractmethod
 from typing import Any, Mapping
 
@@ -47,14 +48,24 @@ def merge_strict(defaults: Mapping[str, Any], overrides: Mapping[str, Any], wher
     return merged
 
 
-def check_numbers(conf: Mapping[str, Any], defaults: Mapping[str, Any], where: str) -> None:
-    """ConfigError naming ``where.key`` for a key whose default is a number (a float) and whose value is text or
-    another non-number; null stays allowed (e.g. ``ratio_threshold: null``, no ratio test)."""
+def check_types(conf: Mapping[str, Any], defaults: Mapping[str, Any], where: str) -> None:
+    """ConfigError naming ``where.key`` for a value of another kind than its default's: a number (int or float)
+    where the default is a number, true/false where it is a boolean, text (or a path) where it is text. Null stays allowed
+    (e.g. ``ratio_threshold: null``, no ratio test), and a key whose default is null takes any value."""
     for key, default in defaults.items():
         value = conf.get(key)
-        if (isinstance(default, float) and value is not None
-                and (isinstance(value, bool) or not isinstance(value, (int, float)))):
-            raise ConfigError(f"'{where}.{key}' must be a number, got {value!r}")
+        if value is None or default is None:
+            continue
+        if isinstance(default, bool):
+            ok, kind = isinstance(value, bool), "true or false"
+        elif isinstance(default, (int, float)):
+            ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+        elif isinstance(default, str):
+            ok, kind = isinstance(value, (str, os.PathLike)), "text"
+        else:
+            continue
+        if not ok:
+            raise ConfigError(f"'{where}.{key}' must be {kind}, got {value!r}")
 
 
 class BaseModel(nn.Module, metaclass=ABCMeta):
@@ -69,7 +80,7 @@ class BaseModel(nn.Module, metaclass=ABCMeta):
         conf.pop("name", None)
         where = type(self).__module__.split(".")[-1]
         self.conf = merge_strict(self.default_conf, conf, where)
-        check_numbers(self.conf, self.default_conf, where)
+        check_types(self.conf, self.default_conf, where)
         self.required_inputs = list(self.required_inputs)
         self._init(self.conf)
 

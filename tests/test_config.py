@@ -191,3 +191,15 @@ def test_a_matcher_number_given_as_text_is_refused_by_name(preset, key):
     with pytest.raises(ConfigError, match=f"'{preset}.{key}' must be a number"):
         matchers.get(preset)({key: "abc", "weights": "random"})
     assert config.load(None, ["matcher.ratio_threshold=null"], matcher=preset)["matcher"]["ratio_threshold"] is None
+
+
+@pytest.mark.parametrize("preset,key,bad,kind", [("lecot", "amp", "sometimes", "true or false"),
+                                                 ("NN-ratio", "do_mutual_check", 1, "true or false"),
+                                                 ("oanet", "small_input", 3, "text"),
+                                                 ("lecot", "min_matches", "many", "a number"),
+                                                 ("AdaLAM", "refit", "never", "true or false")])
+def test_a_matcher_value_of_another_kind_than_its_default_is_refused_by_name(preset, key, bad, kind):
+    """Booleans, numbers and text are checked against the default's kind where the config is read, so a string
+    given for a switch does not silently turn it on."""
+    with pytest.raises(ConfigError, match=f"'matcher.{key}' must be {kind}, got {bad!r}"):
+        config.load(None, [f"matcher.{key}={bad}"], matcher=preset)
