@@ -1,16 +1,22 @@
 """LeCoT (Dai, Du, Tang): Transformer pruner, 2000 → 1000 → 500, every candidate checked against its E."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .base import ConfigError
 from .nets import LeCoTNet
+from .nets._checkpoint import read_meta
 from .protocol import GT_INLIER_THRESHOLD
 from .pruner import PRUNER_CONF, PrunerMatcher, checked_sides
 
 
 DECISIONS = ("residual", "logit", "residual_or_logit")
-PROSAC_ORDERS = ("decision", "mean")
+PROSAC_ORDERS = ("decision", "mean", "fitted")
+ORDER_FEATURES = ("log_residual", "logit", "ratio", "mutual")
+"""The inputs of the ``fitted`` order, each (B, N): log(inlier_threshold / residual), the first block's logit minus
+``logit_threshold``, the candidate's ratio and mutual flag (:func:`order_features`)."""
 
 
 class LeCoT(PrunerMatcher):
@@ -33,6 +39,8 @@ class LeCoT(PrunerMatcher):
       comes first. It scores higher in relative pose on hard20 and KITTI-2 but localized fewer night queries within
       (0.25 m, 2°) on the embedded scene and KITTI-2, so it is not the default (``matchers/weights/lecot.md``,
       fourteenth session).
+    - ``fitted``: the linear score of :data:`ORDER_FEATURES` with the weights the weights file's ``meta.order_weights``
+      records (``python -m matchers.training.fit_order``, a logistic regression on training dumps).
     """
 
     default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit",
@@ -46,6 +54,9 @@ class LeCoT(PrunerMatcher):
             raise ConfigError(f"lecot.prosac_order must be one of {', '.join(PROSAC_ORDERS)}, "
                               f"got {conf['prosac_order']!r}")
         super()._init(conf)
+        self.order_weights = None
+        if conf["prosac_order"] == "fitted":
+            self.order_weights = fitted_order_weights(getattr(self, "weights_path", None))
 
     def build_net(self, conf, side_channels):
         return LeCoTNet(side_channels=side_channels)
@@ -69,12 +80,38 @@ class LeCoT(PrunerMatcher):
             return by_logit, logit_score
         return by_residual | by_logit, torch.maximum(residual_score, logit_score)
 
-    def order(self, out, confidence):
+    def order(self, out, confidence, quantities=None):
         if self.conf["prosac_order"] == "decision":
             return confidence
+        if self.conf["prosac_order"] == "fitted":
+            features = order_features(out, quantities or {}, self.conf["inlier_threshold"],
+                                      float(self.conf["logit_threshold"]))
+            return sum(self.order_weights[k] * features[k] for k in ORDER_FEATURES)
         (_, residual_score), (_, logit_score) = self._rules(out)
         return (residual_score + logit_score) / 2
 
     def score(self, out):
         """Minus the epipolar residual to ê: LeCoT's test ranks by the smallest residuals."""
         return -out["residuals"].float()
+
+
+def order_features(out: dict, quantities: dict, inlier_threshold: float, logit_threshold: float = 0.0) -> dict:
+    """The :data:`ORDER_FEATURES` (B, N) of LeCoT's outputs ``out`` and the candidates' side ``quantities``
+    (``ratio``, ``mutual``; zeros where absent). The log residual is clipped to ±20."""
+    residuals = out["residuals"].float()
+    logits = out["logits"][1].float()
+    log_residual = (math.log(inlier_threshold) - torch.log(residuals.clamp(min=1e-30))).clamp(-20.0, 20.0)
+    zeros = torch.zeros_like(logits)
+    return {"log_residual": log_residual, "logit": logits - logit_threshold,
+            "ratio": torch.as_tensor(quantities.get("ratio", zeros)).float().to(logits.device).expand_as(logits),
+            "mutual": torch.as_tensor(quantities.get("mutual", zeros)).float().to(logits.device).expand_as(logits)}
+
+
+def fitted_order_weights(path) -> dict[str, float]:
+    """The ``fitted`` order's weights from weights file ``path``'s ``meta.order_weights``; a clear error without."""
+    recorded = read_meta(path).get("order_weights") if path is not None else None
+    if not isinstance(recorded, dict) or sorted(recorded) != sorted(ORDER_FEATURES):
+        raise ConfigError(f"lecot.prosac_order 'fitted' needs meta.order_weights ({', '.join(ORDER_FEATURES)}) in "
+                          f"the weights file, and {path} has none: make one with python -m "
+                          "matchers.training.fit_order, or choose prosac_order 'decision' or 'mean'")
+    return {k: float(recorded[k]) for k in ORDER_FEATURES}

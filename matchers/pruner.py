@@ -255,9 +255,9 @@ class PrunerMatcher(BaseModel):
         """The network's own inlier score (B, N), larger = more likely an inlier (:attr:`Pruned.score`)."""
         raise NotImplementedError
 
-    def order(self, out: dict, confidence: torch.Tensor) -> torch.Tensor:
+    def order(self, out: dict, confidence: torch.Tensor, quantities: dict | None = None) -> torch.Tensor:
         """The order (B, N) PROSAC samples the kept correspondences in, larger first (:attr:`Pruned.order`):
-        the decision's ``confidence``."""
+        the decision's ``confidence`` (a subclass may rank by the candidates' side ``quantities`` too)."""
         return confidence
 
     def given(self, candidates: Candidates) -> torch.Tensor:
@@ -278,7 +278,7 @@ class PrunerMatcher(BaseModel):
         with torch.autocast(xs.device.type, dtype=torch.bfloat16, enabled=self.conf["amp"]):
             out = self.net(**inputs)
         inliers, confidence = self.decide(out)
-        order = self.order(out, confidence).float()
+        order = self.order(out, confidence, quantities or {}).float()
         if self.conf["ransac"]:
             inliers = torch.stack([self._ransac(xs[g, 0], inlier, order[g]) for g, inlier in enumerate(inliers)])
         inliers = self.enough(inliers)
