@@ -10,6 +10,7 @@ from .nets import LeCoTNet
 from .nets._checkpoint import read_meta
 from .protocol import GT_INLIER_THRESHOLD
 from .pruner import PRUNER_CONF, PrunerMatcher, checked_sides
+from .side import candidate_quantities
 
 
 DECISIONS = ("residual", "logit", "residual_or_logit")
@@ -90,21 +91,30 @@ class LeCoT(PrunerMatcher):
         (_, residual_score), (_, logit_score) = self._rules(out)
         return (residual_score + logit_score) / 2
 
+    def quantities(self, data, cands):
+        """The side cues' quantities, and with the ``fitted`` order the ratio and mutual flag it ranks by even for a
+        network without side channels."""
+        quantities = super().quantities(data, cands)
+        if self.conf["prosac_order"] == "fitted":
+            quantities = {**candidate_quantities(cands.ratio0, cands.mutual), **quantities}
+        return quantities
+
     def score(self, out):
         """Minus the epipolar residual to ê: LeCoT's test ranks by the smallest residuals."""
         return -out["residuals"].float()
 
 
 def order_features(out: dict, quantities: dict, inlier_threshold: float, logit_threshold: float = 0.0) -> dict:
-    """The :data:`ORDER_FEATURES` (B, N) of LeCoT's outputs ``out`` and the candidates' side ``quantities``
-    (``ratio``, ``mutual``; zeros where absent). The log residual is clipped to ±20."""
+    """The :data:`ORDER_FEATURES` (B, N) of LeCoT's outputs ``out`` and the candidates' side ``quantities`` (their
+    ``ratio`` and ``mutual``, :func:`matchers.side.candidate_quantities`). The log residual is clipped to ±20."""
+    missing = [k for k in ("ratio", "mutual") if k not in quantities]
+    if missing:
+        raise ValueError(f"LeCoT's fitted order needs the candidates' {' and '.join(missing)}")
     residuals = out["residuals"].float()
     logits = out["logits"][1].float()
     log_residual = (math.log(inlier_threshold) - torch.log(residuals.clamp(min=1e-30))).clamp(-20.0, 20.0)
-    zeros = torch.zeros_like(logits)
-    return {"log_residual": log_residual, "logit": logits - logit_threshold,
-            "ratio": torch.as_tensor(quantities.get("ratio", zeros)).float().to(logits.device).expand_as(logits),
-            "mutual": torch.as_tensor(quantities.get("mutual", zeros)).float().to(logits.device).expand_as(logits)}
+    side = {k: torch.as_tensor(quantities[k]).float().to(logits.device).expand_as(logits) for k in ("ratio", "mutual")}
+    return {"log_residual": log_residual, "logit": logits - logit_threshold, **side}
 
 
 def fitted_order_weights(path) -> dict[str, float]:

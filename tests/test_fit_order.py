@@ -104,3 +104,22 @@ def test_fit_order_writes_weights_the_matcher_and_the_evaluator_use(tiny_dump, t
                      "--candidates", "nn", "--no-baselines", "--estimator", "prosac", "--set", "prosac_order=fitted",
                      "--max-pairs", "2", "--threads", "1"]) == 0
     assert "[prosac_order=fitted]" in capsys.readouterr().out
+
+
+def test_fitted_order_gets_the_ratio_and_mutual_flag_without_side_channels(tmp_path):
+    """A network without side channels still ranks by the candidates' real ratio and mutual flag, and the features
+    refuse to stand in zeros for them."""
+    from matchers.candidates import nearest_neighbors
+    path = tmp_path / "plain_side.pth"
+    torch.save({"state_dict": LeCoTNet(side_channels=0).state_dict(),
+                "meta": {"order_weights": dict.fromkeys(ORDER_FEATURES, 1.0)}}, path)
+    model = matchers.get("lecot")({"weights": str(path), "prosac_order": "fitted"})
+    assert model.side == ()
+    d0, d1 = torch.randn(1, 128, 40), torch.randn(1, 128, 50)
+    cands = nearest_neighbors(torch.nn.functional.normalize(d0, dim=1), torch.nn.functional.normalize(d1, dim=1))
+    quantities = model.quantities({}, cands)
+    torch.testing.assert_close(quantities["ratio"], cands.ratio0.float())
+    torch.testing.assert_close(quantities["mutual"], cands.mutual.float())
+    out = {"logits": [torch.zeros(1, 3), torch.zeros(1, 3)], "residuals": torch.ones(1, 3)}
+    with pytest.raises(ValueError, match="ratio and mutual"):
+        order_features(out, {}, 1e-4)
