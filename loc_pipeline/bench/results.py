@@ -123,12 +123,16 @@ MEAN_ORDER = ("--set", "matcher.prosac_order=mean")
 """LeCoT's PROSAC post-step in the order of the mean of its two rules' scores instead of its decision's confidence
 (``matchers.lecot``): ahead in relative pose, behind at night within (0.25 m, 2°) on the embedded scene and KITTI-2,
 so not the default."""
+FITTED_ORDER = ("--set", "matcher.prosac_order=fitted")
+"""LeCoT's PROSAC post-step in its fitted order, the linear score whose weights ``lecot_wide.pth`` records
+(``matchers.training.fit_order``)."""
 
 
 def wide_rows(name: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
     """Pruner ``name``'s localization rows on the wide candidates: without the post-step, with PROSAC (the default),
     with PROSAC and COLMAP's 15-match floor per pair (``min_matches``), with OpenCV's RANSAC as the post-step
-    instead, and with PROSAC after the logit cut of ``RANSAC_CUTS``; LeCoT also with PROSAC in ``MEAN_ORDER``."""
+    instead, and with PROSAC after the logit cut of ``RANSAC_CUTS``; LeCoT also with PROSAC in ``MEAN_ORDER`` and in
+    ``FITTED_ORDER``."""
     plain = ("--matcher", name)
     rows = ((f"{name} without its post-step", (*plain, *NO_POST_STEP)),
             (f"{name} (the default: PROSAC post-step)", plain),
@@ -136,7 +140,8 @@ def wide_rows(name: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
             (f"{name}, RANSAC post-step", (*plain, *RANSAC_POST_STEP)),
             (f"{name}, logit > {RANSAC_CUTS[name][1]:g}, PROSAC post-step", (*plain, *cut_args(name))))
     if name == "lecot":
-        rows += ((f"{name}, PROSAC in the mean order", (*plain, *MEAN_ORDER)),)
+        rows += ((f"{name}, PROSAC in the mean order", (*plain, *MEAN_ORDER)),
+                 (f"{name}, PROSAC in the fitted order", (*plain, *FITTED_ORDER)))
     return rows
 
 
@@ -157,7 +162,7 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
     baselines and the oracle, NG-RANSAC's released networks on both kinds and AdaLAM, each with both estimators; the
     wide rows are also scored over ten draws a pair of either estimator (``--draws``); on the wide candidates the
     networks decide both with their default cut at 0 and with the cuts of ``RANSAC_CUTS``, and LeCoT's default
-    also with PROSAC in its mean order."""
+    also with PROSAC in its mean and its fitted order."""
     nets = ("lecot:residual_or_logit", "oanet", "cne")
     cuts = tuple(cut_spec(name) for name in PRUNERS)
     steps = [evaluate(f"{kind} {est}", data, nets + (cuts if kind == "wide" else ()), "--candidates", kind,
@@ -165,8 +170,9 @@ def headroom_steps(data: str) -> tuple[Step, ...]:
                       *(("--candidate-recall",) if kind == "wide" and est == "ransac" else ()),
                       *(("--draws", "10") if kind == "wide" else ()))
              for kind in ("ratio-mutual", "wide") for est in ("ransac", "prosac")]
-    steps.append(evaluate("wide prosac mean order", data, ("lecot:residual_or_logit",), "--candidates", "wide",
-                          "--no-baselines", "--estimator", "prosac", "--draws", "10", "--set", "prosac_order=mean"))
+    steps += [evaluate(f"wide prosac {order} order", data, ("lecot:residual_or_logit",), "--candidates", "wide",
+                       "--no-baselines", "--estimator", "prosac", "--draws", "10", "--set", f"prosac_order={order}")
+              for order in ("mean", "fitted")]
     ngransac = ("cne", "cne")
     weights = ("--weights", "ngransac-rs-r1.00", "ngransac-rs-r0.80")
     for est in ("ransac", "prosac"):
@@ -225,14 +231,14 @@ def sections() -> list[Section]:
             needs=("../shared/data/train/kitti-2",)),
         Section("strecha-night-wide", "Strecha with night-like queries, wide candidates", tuple(
             localize(key, "strecha-night-wide", *STRECHA, "--night-queries", "100", *args)
-            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 100, needs=("../shared/data/strecha",)),
+            for key, args in WIDE_LOCALIZATION), tables.render_matcher_rows, 106, needs=("../shared/data/strecha",)),
         Section("kitti2-night-wide", "KITTI-2 with night-like queries, wide candidates", tuple(
             localize(key, "kitti2-night", *KITTI2, "--night-queries", "100", *KITTI2_PAIRS, *args)
-            for key, args in (("NN-ratio", ()), *wide_rows("lecot"))), tables.render_matcher_rows, 115,
+            for key, args in (("NN-ratio", ()), *wide_rows("lecot"))), tables.render_matcher_rows, 125,
             needs=("../shared/data/train/kitti-2",)),
         Section("embedded-wide", "The embedded scene, wide candidates", tuple(
             localize(key, "synthetic-4096", *args) for key, args in WIDE_LOCALIZATION),
-            tables.render_matcher_rows, 95),
+            tables.render_matcher_rows, 103),
         Section("castle-pose", "Relative pose on castle-P19, every pruner and candidates", (
             CASTLE_DUMP,
             evaluate("ratio-mutual", "castle.h5", ("lecot:residual_or_logit", "oanet", "cne", "lecot"),
@@ -270,7 +276,7 @@ def sections() -> list[Section]:
             needs=("../shared/data/train/kitti-2",)),
         Section("headroom", "The headroom above NN-ratio: wide candidates, side information, estimators", (
             HARD20_DUMP, KITTI2_DUMP_V3, *headroom_steps("hard20.h5"), *headroom_steps("kitti2_val_v3.h5")),
-            tables.render_evaluator_rows, 270, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
+            tables.render_evaluator_rows, 275, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
         Section("cuts", "The logit cut of the wide candidates, swept on hard20", (
             HARD20_DUMP, KITTI2_DUMP_V3, *sweep_steps("hard20.h5"), *sweep_steps("kitti2_val_v3.h5")),
             tables.render_sweeps, 75, needs=("../shared/data/strecha", "../shared/data/train/kitti-2")),
