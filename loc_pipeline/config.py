@@ -41,10 +41,11 @@ MATCHER_CONFS: dict[str, dict[str, Any]] = {
                   "do_mutual_check": True},
     # the pruners' defaults: every 1-NN match up to ratio 0.95, no mutual check (the wide candidates), with side
     # information (ratio, mutual flag, scale and orientation changes, recorded in the bundled *_wide.pth files);
-    # then PROSAC in the order of the network's confidence; a set too small for the network is kept unpruned.
+    # then PROSAC in the order of the network's confidence (LeCoT's: the fitted order lecot_wide.pth records); a set
+    # too small for the network is kept unpruned.
     # Measured best on the real localization and pose sets (docs/results.md, "..., wide candidates", "The
     # headroom above NN-ratio")
-    "lecot": {"name": "lecot", **_WIDE_CANDIDATES, "decision": "residual_or_logit"},
+    "lecot": {"name": "lecot", **_WIDE_CANDIDATES, "decision": "residual_or_logit", "prosac_order": "fitted"},
     "oanet": {"name": "oanet", **_WIDE_CANDIDATES},
     "cne": {"name": "cne", **_WIDE_CANDIDATES},
     # the pruners on the NN-ratio matches (the defaults until 2026-12-19: what NN-ratio keeps, pruned; no

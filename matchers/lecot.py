@@ -40,8 +40,11 @@ class LeCoT(PrunerMatcher):
       comes first. It scores higher in relative pose on hard20 and KITTI-2 but localized fewer night queries within
       (0.25 m, 2°) on the embedded scene and KITTI-2, so it is not the default (``matchers/weights/lecot.md``,
       fourteenth session).
-    - ``fitted``: the linear score of :data:`ORDER_FEATURES` with the weights the weights file's ``meta.order_weights``
-      records (``python -m matchers.training.fit_order``, a logistic regression on training dumps).
+    - ``fitted`` (the ``lecot`` preset's, on the wide candidates): the linear score of :data:`ORDER_FEATURES` with
+      the weights the weights file's ``meta.order_weights`` records (``python -m matchers.training.fit_order``, a
+      logistic regression on training dumps; ``lecot_wide.pth`` has them). Ahead of ``decision`` in relative pose
+      on hard20 and KITTI-2 and level with it in localization on the embedded scene, fountain-P11 and
+      Herz-Jesus-P8 (``matchers/weights/lecot.md``, fifteenth session). A file without them is refused by name.
     """
 
     default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit",

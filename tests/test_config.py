@@ -32,12 +32,13 @@ def test_matcher_nearest_neighbor_is_the_default_nn_ratio():
 @pytest.mark.parametrize("name", ["lecot", "oanet", "cne"])
 def test_pruner_presets_are_wide_ratio_and_paper_protocols(name):
     """As hloc's presets differ from its models' default_conf, ``--matcher lecot`` is the wide candidates with the
-    post-step, while ``{name: lecot}`` alone (the registry's default_conf) and ``lecot-ratio`` prune the NN-ratio
+    post-step (for LeCoT in its fitted order), while ``{name: lecot}`` alone (the registry's default_conf) and ``lecot-ratio`` prune the NN-ratio
     matches."""
     default = {"name": name, **matchers.get(name).default_conf}
     assert default["ratio_threshold"] == 0.8 and default["do_mutual_check"] and default["small_input"] == "nn"
     assert config.load(None, [], matcher=f"{name}-ratio")["matcher"] == default
-    wide = {**default, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0}
+    wide = {**default, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0,
+            **({"prosac_order": "fitted"} if name == "lecot" else {})}
     assert config.load(None, [], matcher=name)["matcher"] == wide
     assert config.load(None, [], matcher=f"{name}-wide")["matcher"] == wide
     paper = config.load(None, [], matcher=f"{name}-paper")["matcher"]
@@ -132,9 +133,10 @@ MATCHER = {
     "sift_nn-ratio.yaml": ("NN-ratio", {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True}),
     "sift_nn-mutual.yaml": ("NN-mutual", {"name": "nearest_neighbor", "ratio_threshold": None,
                                           "do_mutual_check": True}),
-    "sift_lecot.yaml": ("lecot", {"name": "lecot", **WIDE, "decision": "residual_or_logit", "inlier_threshold": 1e-4}),
+    "sift_lecot.yaml": ("lecot", {"name": "lecot", **WIDE, "decision": "residual_or_logit", "inlier_threshold": 1e-4,
+                                  "prosac_order": "fitted"}),
     "sift_lecot_wide.yaml": ("lecot-wide", {"name": "lecot", **WIDE, "decision": "residual_or_logit",
-                                            "inlier_threshold": 1e-4}),
+                                            "inlier_threshold": 1e-4, "prosac_order": "fitted"}),
     "sift_lecot_ratio.yaml": ("lecot-ratio", {"name": "lecot", **PRUNER, "decision": "residual_or_logit",
                                               "inlier_threshold": 1e-4}),
     "sift_lecot_paper.yaml": ("lecot-paper", {"name": "lecot", **PAPER, "decision": "residual",

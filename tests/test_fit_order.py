@@ -123,3 +123,12 @@ def test_fitted_order_gets_the_ratio_and_mutual_flag_without_side_channels(tmp_p
     out = {"logits": [torch.zeros(1, 3), torch.zeros(1, 3)], "residuals": torch.ones(1, 3)}
     with pytest.raises(ValueError, match="ratio and mutual"):
         order_features(out, {}, 1e-4)
+
+
+def test_the_lecot_preset_ranks_by_the_order_its_bundled_file_records():
+    from loc_pipeline import config
+    conf = config.load(None, [], matcher="lecot")["matcher"]
+    model = matchers.get("lecot")(conf)
+    recorded = read_meta(model.weights_path)["order_weights"]
+    assert conf["prosac_order"] == "fitted" and model.order_weights == recorded
+    assert recorded["ratio"] < 0, "a distinctive match (low ratio) comes first"

@@ -14,5 +14,6 @@ matcher:
   small_input: nn           # fewer than 32 candidates: kept unpruned
   decision: residual_or_logit  # residual to E below 1e-4 or first-block logit > 0
   inlier_threshold: 1.0e-4  # episym to the estimated E
-  ransac: prosac            # post-step in the order of the decision's confidence
+  ransac: prosac            # post-step, sampling in the order below
+  prosac_order: fitted      # the score fitted on training dumps that lecot_wide.pth records (matchers/weights/lecot.md)
   min_matches: 0            # no floor (15, COLMAP's two-view floor, left queries without a pose)
