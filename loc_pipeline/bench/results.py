@@ -123,16 +123,16 @@ MEAN_ORDER = ("--set", "matcher.prosac_order=mean")
 """LeCoT's PROSAC post-step in the order of the mean of its two rules' scores instead of its decision's confidence
 (``matchers.lecot``): ahead in relative pose, behind at night within (0.25 m, 2°) on the embedded scene and KITTI-2,
 so not the default."""
-FITTED_ORDER = ("--set", "matcher.prosac_order=fitted")
-"""LeCoT's PROSAC post-step in its fitted order, the linear score whose weights ``lecot_wide.pth`` records
-(``matchers.training.fit_order``)."""
+DECISION_ORDER = ("--set", "matcher.prosac_order=decision")
+"""LeCoT's PROSAC post-step in its decision's confidence, the preset's order until 2026-12-23; since then the preset
+samples in the fitted order that ``lecot_wide.pth`` records (``matchers.training.fit_order``)."""
 
 
 def wide_rows(name: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
     """Pruner ``name``'s localization rows on the wide candidates: without the post-step, with PROSAC (the default),
     with PROSAC and COLMAP's 15-match floor per pair (``min_matches``), with OpenCV's RANSAC as the post-step
     instead, and with PROSAC after the logit cut of ``RANSAC_CUTS``; LeCoT also with PROSAC in ``MEAN_ORDER`` and in
-    ``FITTED_ORDER``."""
+    ``DECISION_ORDER``."""
     plain = ("--matcher", name)
     rows = ((f"{name} without its post-step", (*plain, *NO_POST_STEP)),
             (f"{name} (the default: PROSAC post-step)", plain),
@@ -141,7 +141,7 @@ def wide_rows(name: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
             (f"{name}, logit > {RANSAC_CUTS[name][1]:g}, PROSAC post-step", (*plain, *cut_args(name))))
     if name == "lecot":
         rows += ((f"{name}, PROSAC in the mean order", (*plain, *MEAN_ORDER)),
-                 (f"{name}, PROSAC in the fitted order", (*plain, *FITTED_ORDER)))
+                 (f"{name}, PROSAC in the decision's order", (*plain, *DECISION_ORDER)))
     return rows
 
 
