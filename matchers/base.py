@@ -50,8 +50,8 @@ def merge_strict(defaults: Mapping[str, Any], overrides: Mapping[str, Any], wher
 
 def check_types(conf: Mapping[str, Any], defaults: Mapping[str, Any], where: str) -> None:
     """ConfigError naming ``where.key`` for a value of another kind than its default's: a number (int or float)
-    where the default is a number, true/false where it is a boolean, text (or a path) where it is text. Null stays allowed
-    (e.g. ``ratio_threshold: null``, no ratio test), and a key whose default is null takes any value."""
+    where the default is a number, true/false where it is a boolean, text (or a path) where it is text. Null stays
+    allowed (e.g. ``ratio_threshold: null``, no ratio test), and a key whose default is null takes any value."""
     for key, default in defaults.items():
         value = conf.get(key)
         if value is None or default is None:

@@ -66,16 +66,18 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, weight: np.ndarray, l2: float = 1
     bias = torch.zeros((), dtype=torch.float64, requires_grad=True)
     opt = torch.optim.LBFGS([coef, bias], max_iter=500, tolerance_grad=1e-10, line_search_fn="strong_wolfe")
 
+    def data_loss():
+        return (ws * torch.nn.functional.binary_cross_entropy_with_logits(xs @ coef + bias, ys, reduction="none")).mean()
+
     def loss_fn():
         opt.zero_grad()
-        loss = (ws * torch.nn.functional.binary_cross_entropy_with_logits(xs @ coef + bias, ys, reduction="none")).mean()
-        total = loss + l2 * (coef ** 2).sum()
+        total = data_loss() + l2 * (coef ** 2).sum()
         total.backward()
         return total
 
     opt.step(loss_fn)
     with torch.no_grad():
-        loss = (ws * torch.nn.functional.binary_cross_entropy_with_logits(xs @ coef + bias, ys, reduction="none")).mean()
+        loss = data_loss()
     return coef.detach().numpy() / sd, float(loss)
 
 
