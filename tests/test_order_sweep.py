@@ -48,7 +48,8 @@ def test_consistency_cues_are_distances_to_the_kept_sets_median_scale_and_circul
     """Orientation differences of 358° and 2° average to 0° on the circle (not 180°): the kept pair is 2° from it."""
     oanet = matchers.get("oanet")({"weights": "random", "inlier_threshold": 0.5})
     quantities = {"ratio": torch.tensor([0.5, 0.6, 0.9, 0.7]), "mutual": torch.tensor([1.0, 1.0, 0.0, 1.0]),
-                  "log_scale": torch.tensor([0.1, 0.3, 2.0, -1.0]), "ori_diff": torch.tensor([358.0, 2.0, 90.0, 180.0])}
+                  "log_scale": torch.tensor([0.1, 0.3, 2.0, -1.0]),
+                  "ori_diff": torch.tensor([358.0, 2.0, 90.0, 180.0])}
     kept = np.array([True, True, False, False])
     out = {"logits": [torch.tensor([[1.0, 2.0, -1.0, 0.0]])]}
     cues = order_sweep.pair_cues("oanet", oanet, out, quantities, kept)
