@@ -104,3 +104,12 @@ def test_main_prints_each_order_and_the_recorded_weights(tiny_dump, fitted_weigh
     assert "| decision |" in out and "| recorded |" in out and "| logit+ratio@all |" in out
     with pytest.raises(SystemExit):
         order_sweep.main(["--model", "oanet", "--data", str(tiny_dump), "--orders", "logit"])
+
+
+def test_consistency_cues_of_a_pair_that_keeps_nothing_are_zero():
+    oanet = matchers.get("oanet")({"weights": "random"})
+    quantities = {"ratio": torch.rand(3), "mutual": torch.ones(3), "log_scale": torch.rand(3),
+                  "ori_diff": torch.tensor([10.0, 20.0, 30.0])}
+    cues = order_sweep.pair_cues("oanet", oanet, {"logits": [torch.zeros(1, 3)]}, quantities, np.zeros(3, bool))
+    np.testing.assert_array_equal(cues["dscale"], 0.0)
+    np.testing.assert_array_equal(cues["dori"], 0.0)

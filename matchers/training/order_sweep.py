@@ -47,7 +47,8 @@ DROPPED = -5.0
 
 def pair_cues(name: str, matcher, out: dict, quantities: dict, kept: np.ndarray) -> dict[str, np.ndarray]:
     """Every cue of :data:`CUES` [``name``] on one pruned pair (outputs ``out``, side ``quantities`` (N,), the
-    decision's ``kept`` mask); the geometric ones only where the dump has the scales and orientations."""
+    decision's ``kept`` mask); the geometric ones only where the dump has the scales and orientations (0 where
+    nothing is kept, whose order does not matter)."""
     q = {k: v[None] for k, v in quantities.items()}
     if name == "lecot":
         base = order_features(out, q, matcher.conf["inlier_threshold"], float(matcher.conf["logit_threshold"]))
@@ -68,13 +69,13 @@ def pair_cues(name: str, matcher, out: dict, quantities: dict, kept: np.ndarray)
         cues = {"logit": out["logits"][-1][0].float().numpy().astype(np.float64) - cut,
                 "ratio": quantities["ratio"].numpy().astype(np.float64),
                 "mutual": quantities["mutual"].numpy().astype(np.float64)}
-    if "log_scale" in quantities and kept.any():
+    if "log_scale" in quantities:
         log_scale = quantities["log_scale"].numpy().astype(np.float64)
-        cues["dscale"] = np.abs(log_scale - np.median(log_scale[kept]))
-    if "ori_diff" in quantities and kept.any():
+        cues["dscale"] = np.abs(log_scale - np.median(log_scale[kept])) if kept.any() else np.zeros(len(kept))
+    if "ori_diff" in quantities:
         angle = quantities["ori_diff"].numpy().astype(np.float64) * (math.pi / 180.0)
-        mean = math.atan2(np.sin(angle[kept]).sum(), np.cos(angle[kept]).sum())
-        cues["dori"] = np.abs(np.angle(np.exp(1j * (angle - mean))))
+        mean = math.atan2(np.sin(angle[kept]).sum(), np.cos(angle[kept]).sum()) if kept.any() else 0.0
+        cues["dori"] = np.abs(np.angle(np.exp(1j * (angle - mean)))) if kept.any() else np.zeros(len(kept))
     return cues
 
 
