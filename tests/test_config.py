@@ -32,8 +32,8 @@ def test_matcher_nearest_neighbor_is_the_default_nn_ratio():
 @pytest.mark.parametrize("name", ["lecot", "oanet", "cne"])
 def test_pruner_presets_are_wide_ratio_and_paper_protocols(name):
     """As hloc's presets differ from its models' default_conf, ``--matcher lecot`` is the wide candidates with the
-    post-step (for LeCoT in its fitted order), while ``{name: lecot}`` alone (the registry's default_conf) and ``lecot-ratio`` prune the NN-ratio
-    matches."""
+    post-step (for LeCoT in its fitted order), while ``{name: lecot}`` alone (the registry's default_conf) and
+    ``lecot-ratio`` prune the NN-ratio matches."""
     default = {"name": name, **matchers.get(name).default_conf}
     assert default["ratio_threshold"] == 0.8 and default["do_mutual_check"] and default["small_input"] == "nn"
     assert config.load(None, [], matcher=f"{name}-ratio")["matcher"] == default
