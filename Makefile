@@ -23,7 +23,7 @@ test: $(VENV)/.installed
 
 # Every table of docs/results.md, regenerated into outputs/results/results.md (hours of CPU; see --list).
 results: $(VENV)/.installed
-	$(PY) -m loc_pipeline.bench.results --out outputs/results
+	$(PY) -m experiments.results --out outputs/results
 
 clean:
 	rm -rf outputs datasets/synthetic

@@ -41,6 +41,25 @@ def single_thread():
     torch.set_num_threads(n)
 
 
+FOUNTAIN_PAIR = ("0004.jpg", "0006.jpg")
+"""The fountain-P11 pair of the AdaLAM tests (tests/test_adalam.py and experiments/tests/test_adalam_eval.py)."""
+
+
+@pytest.fixture(scope="module")
+def fountain(single_thread):
+    """Features (features.h5 layout, as tensors with a batch axis) and GT cameras of fountain-P11's FOUNTAIN_PAIR."""
+    import numpy as np
+    import torch
+    from loc_pipeline import extract, match
+    from loc_pipeline.datasets import strecha
+    scene = shared_path("data", "strecha", "fountain-P11")
+    feats = [extract.extract_image(scene / "images" / name, dict(extract.DEFAULT_CONF)) for name in FOUNTAIN_PAIR]
+    cams = [strecha.read_camera_file(scene / "gt_dense_cameras" / f"{name}.camera", tuple(f["image_size"]))
+            for name, f in zip(FOUNTAIN_PAIR, feats)]
+    tensors = [{k: torch.from_numpy(np.asarray(v, np.float32))[None] for k, v in f.items()} for f in feats]
+    return {"scene": scene, "feats": feats, "cams": cams, "data": match.pair_inputs(*tensors)}
+
+
 @pytest.fixture(scope="module")
 def small_town(tmp_path_factory) -> Path:
     """The embedded town with 12 database images and 3 day + 3 night queries at 640x480 (seconds to render)."""

@@ -1,5 +1,5 @@
 """AdaLAM as a registry matcher: real matches on a Strecha pair, its conf and preset, features without scales or
-orientations, and the dump evaluation's reconstruction of its inputs."""
+orientations (the dump evaluation: experiments/tests/test_adalam_eval.py)."""
 from pathlib import Path
 
 import h5py
@@ -8,30 +8,15 @@ import pytest
 import torch
 
 import matchers
-from loc_pipeline import config, dump, extract, match
-from loc_pipeline.datasets import strecha
+from loc_pipeline import config, extract, match
 from loc_pipeline.formats.io import names_to_pair
 from matchers.adalam import KORNIA_KEYS, AdaLAM, MissingGeometryError
 from matchers.base import ConfigError
 from matchers.candidates import nearest_neighbors
-from matchers.training import adalam_eval
-from matchers.training.data import read_pairs, write_pairs
 
-from conftest import shared_path
+from conftest import FOUNTAIN_PAIR as PAIR
 
 AACHEN = Path(__file__).resolve().parents[1] / "configs" / "aachen"
-PAIR = ("0004.jpg", "0006.jpg")
-
-
-@pytest.fixture(scope="module")
-def fountain(tmp_path_factory, single_thread):
-    """Features (features.h5 layout, as tensors with a batch axis) and GT cameras of a fountain-P11 pair."""
-    scene = shared_path("data", "strecha", "fountain-P11")
-    feats = [extract.extract_image(scene / "images" / name, dict(extract.DEFAULT_CONF)) for name in PAIR]
-    cams = [strecha.read_camera_file(scene / "gt_dense_cameras" / f"{name}.camera", tuple(f["image_size"]))
-            for name, f in zip(PAIR, feats)]
-    tensors = [{k: torch.from_numpy(np.asarray(v, np.float32))[None] for k, v in f.items()} for f in feats]
-    return {"scene": scene, "feats": feats, "cams": cams, "data": match.pair_inputs(*tensors)}
 
 
 def epipolar_error(cams, k0: np.ndarray, k1: np.ndarray) -> np.ndarray:
@@ -162,22 +147,3 @@ def test_registry_preset_alias_and_aachen_config():
     conf = config.load(AACHEN / "sift_adalam.yaml")
     assert conf == config.load(AACHEN / "base.yaml", [], matcher="AdaLAM")
     assert conf["matcher"] == section and conf["dataset"] == "aachen"
-
-
-def test_the_dump_evaluation_rebuilds_the_matchers_inputs(fountain, tmp_path, capsys):
-    """AdaLAM on a dump pair (calibrated coordinates and side cues only) keeps what the matcher keeps on the
-    features it was dumped from, up to the image size (2·c instead of the true size)."""
-    views = dump.load_strecha(fountain["scene"]).views
-    a, b = (next(v for v in views if v.name.endswith(name)) for name in PAIR)
-    write_pairs(tmp_path / "d.h5", [dump.make_pair(a, b, *fountain["feats"])])
-    mask = adalam_eval.adalam_mask(read_pairs(tmp_path / "d.h5")[0], dict(AdaLAM.default_conf))
-    matcher = AdaLAM()(fountain["data"])["matches0"][0].numpy() > -1
-    assert (mask & matcher).sum() / (mask | matcher).sum() > 0.95
-    assert adalam_eval.main(["--data", str(tmp_path / "d.h5")]) == 0
-    printed = capsys.readouterr().out
-    assert "| AdaLAM + RANSAC |" in printed and "| NN-ratio(0.8, mutual) + RANSAC |" in printed
-    assert f"AdaLAM keeps {mask.sum():.1f}" in printed
-    assert adalam_eval.main(["--data", str(tmp_path / "d.h5"), "--estimator", "prosac"]) == 0
-    printed = capsys.readouterr().out
-    assert "| AdaLAM + PROSAC |" in printed and "| NN-ratio(0.8, mutual) + PROSAC |" in printed
-    assert "Pose by PROSAC" in printed and "+ RANSAC" not in printed

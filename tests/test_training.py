@@ -313,41 +313,6 @@ def test_evaluate_model_spec_sets_the_logit_cut(tiny_dump, capsys):
     assert float(rows["lecot:logit@-50"][3]) > 0 and float(rows["lecot:logit@50"][3]) == 0  # recall: all, none
 
 
-def test_cut_sweep_rows_are_the_evaluators_at_each_cut(tiny_dump, capsys):
-    """One network pass decided under several cuts gives, cut for cut, the rows ``evaluate --model lecot:logit@CUT``
-    prints after a pass of its own."""
-    from matchers.training import cut_sweep
-    from matchers.training import evaluate as tev
-    args = ["--data", str(tiny_dump), "--max-pairs", "3", "--threads", "1"]
-    assert tev.main(["--model", "lecot:logit@-0.5", "lecot:logit@0.5", "--no-baselines", *args]) == 0
-    rows = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| lecot")]
-    assert cut_sweep.main(["--model", "lecot:logit", "--cuts", "-0.5", "0.5", "--draws", "1", "--candidates", "nn",
-                           *args]) == 0
-    swept = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| -0.5") or
-             r.startswith("| 0.5")]
-    assert len(rows) == len(swept) == 2
-    for ev_row, sw_row in zip(rows, swept):
-        assert [ev_row[2], ev_row[3], ev_row[5]] == [sw_row[2], sw_row[3], sw_row[8]]  # precision, recall, mAP5°
-    assert float(swept[0][4]) >= float(swept[1][4])  # a lower cut keeps at least as many
-    with pytest.raises(SystemExit):
-        cut_sweep.main(["--model", "lecot", "--cuts", "0", *args])
-    assert "residual rule" in capsys.readouterr().err
-    assert tev.main(["--model", *args]) == 0
-    baseline = next(r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| NN-ratio(0.8) +"))
-    assert cut_sweep.main(["--model", "NN-ratio", "--no-mutual", "--cuts", "0.8", "--draws", "1", *args]) == 0
-    out = capsys.readouterr().out
-    assert "| NN-ratio, ratio threshold |" in out
-    row = next(r.split("|") for r in out.splitlines() if r.startswith("| 0.8 |"))
-    assert [baseline[2], baseline[3], baseline[5]] == [row[2], row[3], row[8]]
-    assert tev.main(["--model", "lecot:logit@0.5", "--no-baselines", "--estimator", "prosac", *args]) == 0
-    prosac = next(r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| lecot"))
-    assert cut_sweep.main(["--model", "lecot:logit", "--cuts", "0.5", "--draws", "1", "--candidates", "nn",
-                           "--estimator", "prosac", *args]) == 0
-    out = capsys.readouterr().out
-    assert "mAP5° PROSAC, mean ± sd" in out
-    assert prosac[5] == next(r.split("|") for r in out.splitlines() if r.startswith("| 0.5 |"))[8]
-
-
 def test_ratio_mutual_candidates_restrict_training_pairs(tiny_dump, tmp_path):
     pair = tdata.read_pairs(tiny_dump)[0]
     keep = tdata.candidate_mask(pair, "ratio-mutual")
@@ -476,10 +441,9 @@ def test_format_1_dumps_stay_readable_and_are_told_apart(tmp_path):
 
 
 
-def test_evaluate_and_cut_sweep_set_a_conf_value_and_name_it(tiny_dump, capsys):
-    """``--set prosac_order=…`` reaches the matcher in both tools (their PROSAC rows agree) and names the rows; a key
-    no model has, one another option sets or that does nothing here, or one the estimator ignores is refused."""
-    from matchers.training import cut_sweep
+def test_evaluate_sets_a_conf_value_and_names_it(tiny_dump, capsys):
+    """``--set prosac_order=…`` reaches the matcher and names the rows; a key no model has, one another option sets
+    or that does nothing here, or one the estimator ignores is refused."""
     from matchers.training import evaluate as tev
     args = ["--data", str(tiny_dump), "--max-pairs", "3", "--threads", "1"]
     rows = {}
@@ -490,12 +454,6 @@ def test_evaluate_and_cut_sweep_set_a_conf_value_and_name_it(tiny_dump, capsys):
         names = [r.split("|")[1].strip() for r in out.splitlines() if r.startswith(("| lecot", "| oanet"))]
         assert names == [f"lecot:residual_or_logit [prosac_order={order}]", "oanet"]
         rows[order] = next(r.split("|") for r in out.splitlines() if r.startswith("| lecot"))
-        assert cut_sweep.main(["--model", "lecot:residual_or_logit", "--cuts", "0", "--draws", "1", "--candidates",
-                               "nn", "--estimator", "prosac", "--set", f"prosac_order={order}", *args]) == 0
-        out = capsys.readouterr().out
-        assert f"| lecot:residual_or_logit [prosac_order={order}], cut |" in out
-        swept = next(r.split("|") for r in out.splitlines() if r.startswith("| 0 |"))
-        assert [rows[order][2], rows[order][3], rows[order][5]] == [swept[2], swept[3], swept[8]]
     assert rows["decision"][2:4] == rows["mean"][2:4]  # the order changes the pose, not what is kept
     assert tev.pruner("lecot", None, "nn", "residual_or_logit", sets={"prosac_order": "mean"}).conf[
         "prosac_order"] == "mean"

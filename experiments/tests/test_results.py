@@ -1,4 +1,4 @@
-"""``python -m loc_pipeline.bench.results``: its registry and docs/results.md name the same sections and show the
+"""``python -m experiments.results``: its registry and docs/results.md name the same sections and show the
 same commands, and the tables it makes from real outputs are the ones the doc shows."""
 from __future__ import annotations
 
@@ -7,15 +7,15 @@ from pathlib import Path
 
 import pytest
 
-from conftest import shared_path
-from loc_pipeline.bench import results, results_tables
+from experiments import results, results_tables
+from tests.conftest import shared_path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "results.md"
 RANSAC_DRAWS_HEAD = "| method | mAP5° RANSAC, mean ± sd |"
 """How the evaluator's table of RANSAC draws begins."""
 
-# The table.md that `python -m loc_pipeline.bench.results --only embedded-nn-ratio` made on 2026-12-17 (AMD EPYC):
+# The table.md that `python -m experiments.results --only embedded-nn-ratio` made on 2026-12-17 (AMD EPYC):
 # the embedded scene, NN-ratio, 4096 keypoints, byte for byte.
 REAL_TABLE_MD = """\
 **synthetic · nearest_neighbor**
@@ -175,11 +175,11 @@ def test_a_draws_run_gives_its_rows_and_a_second_table_of_its_draws(tmp_path):
 
 
 def test_each_cut_sweep_table_is_kept_under_its_run(tmp_path):
-    from matchers.training.cut_sweep import sweep_table
+    from experiments.cut_sweep import sweep_table
 
     row = {"precision": 0.5, "recall": 0.25, "kept": 12.0, "mAP5_ransac": 0.5, "mAP20_ransac": 0.6}
     section = registry()["cuts"]
-    sweeps = [s for s in section.steps if s.argv[0] == "matchers.training.cut_sweep"]
+    sweeps = [s for s in section.steps if s.argv[0] == "experiments.cut_sweep"]
     assert {s.key for s in sweeps} >= {"hard20 lecot:logit", "kitti2_val_v3 oanet"}
     for step in sweeps:
         (tmp_path / f"{step.key}.stdout").write_text(sweep_table({1.0: row}, step.argv[2], 80, 1) + "\n")

@@ -1,6 +1,6 @@
 """Average the weights of checkpoints fine-tuned from one start (a uniform "model soup") into one weight file.
 
-``python -m matchers.training.average --model lecot --ckpts a.pth b.pth c.pth --out soup.pth``.
+``python -m experiments.average --model lecot --ckpts a.pth b.pth c.pth --out soup.pth``.
 Every input is what a matcher's ``weights`` reads (a training checkpoint, an exported file, a state_dict), read
 as the matchers read it (``matchers.nets._checkpoint``); they must hold the same tensors and the same side cues.
 Floating tensors (BatchNorm's running statistics included) are averaged in float64; integer buffers such as

@@ -1,7 +1,7 @@
 """AdaLAM on the stored 1-NN matches of an OANet-format dump, scored as ``matchers.training.evaluate`` scores a
 baseline, beside NN-ratio(0.8, mutual) + RANSAC in the same run.
 
-``python -m matchers.training.adalam_eval --data hard20.h5`` prints the evaluator's markdown table. A dump holds
+``python -m experiments.adalam_eval --data hard20.h5`` prints the evaluator's markdown table. A dump holds
 calibrated coordinates and side cues, no descriptors, so :func:`adalam_mask` rebuilds what AdaLAM reads: pixel
 coordinates ``x·f + c − 0.5`` (the dump's ``xs = (keypoint + 0.5 − c) / f``), image sizes ``2·c``, Lowe's ratio
 squared (``ratios``²), the mutual flags, and scales and orientations relative to image 0 (1 and 0 there,
@@ -26,9 +26,10 @@ from matchers.base import ConfigError
 from matchers.candidates import stored_candidate_mask
 from matchers.protocol import RATIO_THRESHOLD
 
-from . import metrics
-from .data import read_pairs
-from .evaluate import ESTIMATOR_LABELS, NN_RATIO_MUTUAL, baseline_label, evaluate_baseline, markdown_table
+from matchers.training import metrics
+from matchers.training.data import read_pairs
+from matchers.training.evaluate import (ESTIMATOR_LABELS, NN_RATIO_MUTUAL, baseline_label, evaluate_baseline,
+                                        markdown_table)
 
 GEOMETRY_GROUPS = {"scale_rate_threshold": "logscales", "orientation_difference_threshold": "doris"}
 """The dump group each of AdaLAM's checks reads."""

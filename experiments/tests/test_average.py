@@ -1,4 +1,4 @@
-"""matchers.training.average: a uniform weight average of checkpoints from one start, in export's layout, that the
+"""experiments.average: a uniform weight average of checkpoints from one start, in export's layout, that the
 matchers and ``train --init`` read; mismatched files are refused by name."""
 import pytest
 import torch
@@ -6,7 +6,8 @@ import torch
 import matchers
 from matchers.nets import LeCoTNet
 from matchers.side import num_channels
-from matchers.training.average import AverageError, average, main
+
+from experiments.average import AverageError, average, main
 
 ALL = ["ratio", "mutual", "scale", "orientation"]
 

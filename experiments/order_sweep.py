@@ -1,6 +1,6 @@
 """Compare the orders PROSAC samples a pruner's kept matches in, one network pass a pair: fitted orders of other cues.
 
-``python -m matchers.training.order_sweep --model lecot --fit kitti1.h5 temple.h5 --data hard20.h5 kitti2_val.h5
+``python -m experiments.order_sweep --model lecot --fit kitti1.h5 temple.h5 --data hard20.h5 kitti2_val.h5
 --orders decision recorded log_residual+logit+ratio+mutual+dscale+dori --draws 10`` runs the matcher once a pair
 over the wide candidates of every dump, keeps its default decision, and scores each order of that same kept set by
 ten PROSAC draws a pair, the relative-pose evaluator's rows (``matchers.training.evaluate``). An order is
@@ -28,10 +28,10 @@ from tqdm import tqdm
 from matchers.lecot import fitted_order_weights, order_features
 from matchers.protocol import GT_INLIER_THRESHOLD
 
-from . import metrics
-from .data import candidate_mask, check_candidates, pair_quantities, read_pairs
-from .evaluate import ESTIMATOR_LABELS, MODELS, _row, prediction, prune_pair, pruner, unpruned
-from .fit_order import fit_logistic
+from matchers.training import metrics
+from matchers.training.data import candidate_mask, check_candidates, pair_quantities, read_pairs
+from matchers.training.evaluate import ESTIMATOR_LABELS, MODELS, _row, prediction, prune_pair, pruner, unpruned
+from matchers.training.fit_order import fit_logistic
 
 SHARED_CUES = ("ratio", "mutual", "dscale", "dori")
 LECOT_CUES = ("log_residual", "logit", "w0", "w0b", "w1b", "w2", "in1", "in2")

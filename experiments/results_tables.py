@@ -1,4 +1,4 @@
-"""The markdown tables of docs/results.md, made from what ``loc_pipeline.bench.results`` ran: a localize run's
+"""The markdown tables of docs/results.md, made from what ``experiments.results`` ran: a localize run's
 ``table.md`` and ``manifest.json`` (copied to ``raw/<section>/<key>/``), the evaluator's and the bf16 benchmark's
 printed output (``raw/<section>/<key>.stdout``). Cells keep the digits the tools printed; ``100.0`` is shown as
 ``100``, nothing is rounded."""
@@ -206,7 +206,7 @@ def render_sweeps(section, raw: Path, runs: Path) -> str:
     """Each ``cut_sweep`` run's printed table under the run's name, in the order of the commands."""
     out = []
     for step in section.steps:
-        if step.argv[0] != "matchers.training.cut_sweep":
+        if step.argv[0] != "experiments.cut_sweep":
             continue
         path = raw / f"{step.key}.stdout"
         lines = path.read_text().splitlines() if path.exists() else []

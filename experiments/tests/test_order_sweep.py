@@ -15,7 +15,9 @@ from matchers.nets import LeCoTNet
 from matchers.nets._checkpoint import read_meta
 from matchers.training import data as tdata
 from matchers.training import evaluate as tev
-from matchers.training import metrics, order_sweep
+from matchers.training import metrics
+
+from experiments import order_sweep
 
 
 @pytest.fixture(scope="module")

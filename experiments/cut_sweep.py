@@ -1,6 +1,6 @@
 """Sweep a pruner's cut on its logit over a dump, one network pass a pair: the calibration of the inlier decision.
 
-``python -m matchers.training.cut_sweep --model lecot:logit --data hard20.h5 --candidates wide --cuts 0 0.5 1 2
+``python -m experiments.cut_sweep --model lecot:logit --data hard20.h5 --candidates wide --cuts 0 0.5 1 2
 --draws 10`` prints one row per cut with the relative-pose evaluator's numbers (``matchers.training.evaluate``):
 precision, recall, the matches kept per pair, mAP5°/mAP20° with RANSAC (or ``--estimator prosac``) as the mean ± sd
 over ``--draws`` draws a pair, and draw 0 alone. Each row is what ``evaluate --model lecot:logit@CUT`` gives,
@@ -25,10 +25,11 @@ from matchers.candidates import stored_candidate_mask
 from matchers.estimators import DRAW_METHODS
 from matchers.protocol import GT_INLIER_THRESHOLD
 
-from . import metrics
-from .data import candidate_mask, pair_quantities
-from .evaluate import (CUT_KEYS, ESTIMATOR_LABELS, _load_pairs, _row, evaluate_baseline, parse_model_spec,
-                       parse_sets, prediction, prune_pair, pruner, sets_label, unpruned)
+from matchers.training import metrics
+from matchers.training.data import candidate_mask, pair_quantities
+from matchers.training.evaluate import (CUT_KEYS, ESTIMATOR_LABELS, _load_pairs, _row, evaluate_baseline,
+                                        parse_model_spec, parse_sets, prediction, prune_pair, pruner, sets_label,
+                                        unpruned)
 
 SWEEP_CANDIDATES = ("nn", "wide", "ratio-mutual")
 NN_RATIO = "NN-ratio"
