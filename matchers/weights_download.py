@@ -136,7 +136,9 @@ def mismatch(path: Path, entry: OfficialFile) -> str | None:
     return None
 
 
-def _opener(url: str) -> urllib.request.OpenerDirector:
+def opener(url: str) -> urllib.request.OpenerDirector:
+    """The URL opener for ``url``: the environment's proxies, except for the local host (a test or mirror server
+    on 127.0.0.1 is reached directly); the weights and the dataset downloads both open URLs through it."""
     host = urllib.parse.urlsplit(url).hostname or ""
     if host in ("127.0.0.1", "localhost", "::1"):
         return urllib.request.build_opener(urllib.request.ProxyHandler({}))
@@ -150,7 +152,7 @@ def _local_hint(entry: OfficialFile) -> str:
 
 def _transfer(url: str, tmp: Path, desc: str, timeout: float) -> None:
     """Write the body of ``url`` to ``tmp``, refusing one shorter than its Content-Length."""
-    with _opener(url).open(url, timeout=timeout) as response, open(tmp, "wb") as f:
+    with opener(url).open(url, timeout=timeout) as response, open(tmp, "wb") as f:
         total = response.headers.get("Content-Length")
         total = int(total) if total is not None else None
         with tqdm(total=total, unit="B", unit_scale=True, desc=desc, disable=None, leave=False) as bar:

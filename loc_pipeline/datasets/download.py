@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Sequence
 
 from matchers.base import UserError
+from matchers.weights_download import opener
 
 logger = logging.getLogger("loc_pipeline")
 
@@ -67,13 +68,6 @@ def sha256sum(path: Path) -> str:
     return h.hexdigest()
 
 
-def _opener(url: str) -> urllib.request.OpenerDirector:
-    host = urllib.parse.urlsplit(url).hostname or ""
-    if host in ("127.0.0.1", "localhost", "::1"):
-        return urllib.request.build_opener(urllib.request.ProxyHandler({}))
-    return urllib.request.build_opener()
-
-
 def verify(path: Path, entry: Entry) -> None:
     """Raise DownloadError (and delete ``path``) if its size or sha256 differs from ``entry``."""
     size = path.stat().st_size
@@ -98,13 +92,13 @@ def fetch(url: str, dest: Path, entry: Entry, retries: int = 3, timeout: float =
         return dest
     partial = dest.with_name(dest.name + ".partial")
     dest.parent.mkdir(parents=True, exist_ok=True)
-    opener = _opener(url)
+    url_opener = opener(url)
     attempt = 0
     while True:
         have = partial.stat().st_size if partial.exists() else 0
         request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
         try:
-            with opener.open(request, timeout=timeout) as response:
+            with url_opener.open(request, timeout=timeout) as response:
                 if have and response.status != 206:
                     logger.info("download: %s: server ignored the range request, starting again", url)
                     have = 0
