@@ -23,10 +23,18 @@ logger = logging.getLogger("loc_pipeline")
 D_BUNDLER = np.diag([1.0, -1.0, -1.0])
 
 
-def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z), w ≥ 0, of a rotation matrix."""
-    x, y, z, w = pycolmap.Rotation3d(np.asarray(R, np.float64)).quat
-    q = np.array([w, x, y, z])
+def rotmat_to_qvec(R) -> np.ndarray:
+    """Unit Hamilton quaternion (w, x, y, z), w ≥ 0, of a rotation matrix: that of the nearest rotation where
+    ``R`` is not quite orthonormal (a matrix read from text), by Bar-Itzhack's eigenvector method."""
+    R = np.asarray(R, np.float64)
+    K = np.array([
+        [R[0, 0] - R[1, 1] - R[2, 2], R[1, 0] + R[0, 1], R[2, 0] + R[0, 2], R[2, 1] - R[1, 2]],
+        [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], R[2, 1] + R[1, 2], R[0, 2] - R[2, 0]],
+        [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], R[1, 0] - R[0, 1]],
+        [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]],
+    ]) / 3.0
+    w, v = np.linalg.eigh(K)
+    q = v[[3, 0, 1, 2], np.argmax(w)]
     return -q if q[0] < 0 else q
 
 

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from ..nvm import rotmat_to_qvec
 from .render import (INNER_HALF, SCENE_VERSION, TOWN_HALF, Scene, cast_rays, make_scene,
                                render_view)
 
@@ -46,20 +47,6 @@ def look_at(center, yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.
     x, yv = np.cos(r) * x + np.sin(r) * yv, -np.sin(r) * x + np.cos(r) * yv
     R = np.stack([x, yv, z])
     return R, -R @ np.asarray(center, np.float64)
-
-
-def rotmat_to_qvec(R) -> np.ndarray:
-    """Hamilton quaternion (w, x, y, z), w >= 0, of a rotation matrix."""
-    R = np.asarray(R, np.float64)
-    K = np.array([
-        [R[0, 0] - R[1, 1] - R[2, 2], R[1, 0] + R[0, 1], R[2, 0] + R[0, 2], R[2, 1] - R[1, 2]],
-        [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], R[2, 1] + R[1, 2], R[0, 2] - R[2, 0]],
-        [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], R[1, 0] - R[0, 1]],
-        [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]],
-    ]) / 3.0
-    w, v = np.linalg.eigh(K)
-    q = v[[3, 0, 1, 2], np.argmax(w)]
-    return -q if q[0] < 0 else q
 
 
 DB_CLUSTER = 3
