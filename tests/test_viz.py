@@ -13,6 +13,7 @@ import pytest
 pytest.importorskip("matplotlib")
 from loc_pipeline import config, viz  # noqa: E402
 from loc_pipeline.formats.io import write_poses, write_query_list  # noqa: E402
+from matchers.training import metrics  # noqa: E402
 
 
 def texts(fig) -> str:
@@ -108,7 +109,8 @@ def test_pose_eval_and_precision_recall_tables():
     t = texts(fig)
     assert "precision (%)" in t and "50.00" in t and "—" in t and "7 pairs" in t
     gt = np.array([1, 1, 0, 0], bool)
-    assert viz.precision_recall(np.array([1, 0, 1, 0], bool), gt) == (0.5, 0.5)
+    assert metrics.precision_recall(np.array([1, 0, 1, 0], bool), gt, th=None) == (0.5, 0.5)  # gt: a mask
+    assert metrics.precision_recall(np.array([1, 0, 1, 0], bool), np.where(gt, 0.0, 1.0)) == (0.5, 0.5)  # residuals
     fig = viz.pair_precision_recall_table([("nn", np.array([1, 0, 1, 0], bool), gt)], 2)
     assert "50.0" in texts(fig) and "4 px" in texts(fig)
 

@@ -26,7 +26,7 @@ from .runs import (
 )
 from .two_view import (
     PairData, candidates, default_pair, epipolar_error_px, evaluate_pruners, given_mask, lecot_stages, load_pair,
-    localize_args, matcher_conf, nn_candidates, pair_inputs, pair_precision_recall_table, precision_recall,
-    run_matcher, split_cameras,
+    localize_args, matcher_conf, nn_candidates, pair_inputs, pair_precision_recall_table, run_matcher,
+    split_cameras,
 )
 from .scene3d import QueryPose, plot_scene, plotly_available, sample_points

@@ -184,19 +184,13 @@ def lecot_stages(model, pair: PairData) -> dict:
                          + f": {int(final.sum())}"]}
 
 
-def precision_recall(kept: np.ndarray, gt_inlier: np.ndarray) -> tuple[float, float]:
-    """Precision (share of kept that are GT inliers) and recall (share of GT inliers kept), in [0, 1]."""
-    kept, gt_inlier = np.asarray(kept, bool), np.asarray(gt_inlier, bool)
-    tp = float(np.sum(kept & gt_inlier))
-    return tp / max(float(kept.sum()), 1.0), tp / max(float(gt_inlier.sum()), 1.0)
-
-
 def pair_precision_recall_table(rows: Sequence[tuple[str, np.ndarray, np.ndarray]], num_gt: int,
                                 threshold_px: float = GT_INLIER_PX, *, title: str | None = None) -> Figure:
     """Per matcher (``(name, kept mask over candidates, GT-inlier mask)``): kept, precision, recall, as a table."""
+    from matchers.training.metrics import precision_recall
     table = []
     for name, kept, gt in rows:
-        p, r = precision_recall(kept, gt)
+        p, r = precision_recall(kept, gt, th=None)
         table.append([name, str(int(np.sum(kept))), f"{100 * p:.1f}", f"{100 * r:.1f}"])
     return plot_table(["matcher", "kept matches", "precision (%)", "recall (%)"], table,
                       title=title or "What each matcher keeps, against the ground truth",

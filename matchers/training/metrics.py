@@ -134,10 +134,12 @@ def pose_map(err_q, err_t) -> dict:
     return {f"mAP{int(THS[i])}": float(np.mean(acc[:i])) for i in range(1, len(THS))}
 
 
-def precision_recall(pred: np.ndarray, ys: np.ndarray, th: float = GT_INLIER_THRESHOLD) -> tuple[float, float]:
-    """Precision and recall of a predicted inlier mask against ``ys < th`` for one pair."""
+def precision_recall(pred: np.ndarray, ys: np.ndarray, th: float | None = GT_INLIER_THRESHOLD) -> tuple[float, float]:
+    """Precision (the share of the predicted inliers that are GT inliers) and recall (the share of the GT inliers
+    predicted) of a predicted inlier mask for one pair, in [0, 1]. The GT inliers are ``ys < th``, ``ys`` the pair's
+    GT residuals, or with ``th=None`` ``ys`` itself, a GT-inlier mask."""
     pred = np.asarray(pred, bool).reshape(-1)
-    gt = np.asarray(ys).reshape(-1) < th
+    gt = np.asarray(ys, bool).reshape(-1) if th is None else np.asarray(ys).reshape(-1) < th
     tp = float(np.sum(pred & gt))
     prec = tp / max(float(pred.sum()), 1.0)
     rec = tp / max(float(gt.sum()), 1.0)
