@@ -17,6 +17,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from matchers.base import check_device
+
 from . import (__version__, config as config_mod, datasets, evaluate, extract, localization, match, pairs, reconstruct,
                retrieval, triangulate)
 from .runtime import errors, executor, lock
@@ -62,14 +64,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-report", action="store_true", help="do not write OUTPUTS/report.html (loc_pipeline.report)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
-
-
-def check_device(device: str) -> None:
-    if device == "cuda":
-        import torch
-        if not torch.cuda.is_available():
-            raise config_mod.ConfigError("config key 'device' is 'cuda' but no CUDA GPU is available "
-                                         "(use --set device=cpu)")
 
 
 def check_weights(matcher: dict) -> None:
@@ -220,7 +214,7 @@ def run(args: argparse.Namespace) -> dict:
     conf = config_mod.load(args.config, args.overrides, args.matcher)
     executor.apply_arguments(conf, args)
     dataset = args.dataset or conf.get("dataset") or "synthetic"
-    check_device(conf["device"])
+    check_device(conf["device"], "--set device=")
     check_weights(conf["matcher"])
     out = Path(args.outputs or Path("outputs") / dataset / conf["matcher"]["name"])
     with lock.hold(out), executor.session(conf["executor"]):

@@ -34,6 +34,22 @@ class ConfigError(UserError, ValueError):
     """A configuration key that does not exist, has the wrong type or an out-of-range value."""
 
 
+class DeviceError(UserError, RuntimeError):
+    """A device asked for that this machine does not have (``cuda`` without a usable GPU)."""
+
+
+def check_device(device: str, option: str = "--device") -> torch.device:
+    """The torch device ``device`` names; :class:`DeviceError` for ``cuda`` without a usable GPU. The message
+    names the value as the caller's user sets it, through ``option``: ``--device`` (``--device cuda``), or a form
+    ending in ``=`` such as ``--set device=`` (``--set device=cuda``)."""
+    if device == "cuda" and not torch.cuda.is_available():
+        sep = "" if option.endswith("=") else " "
+        built = "with" if torch.version.cuda else "without"
+        raise DeviceError(f"{option}{sep}cuda: no CUDA GPU is available (torch {torch.__version__} was built {built} "
+                          f"CUDA, torch.cuda.is_available() is False); run with {option}{sep}cpu")
+    return torch.device(device)
+
+
 def merge_strict(defaults: Mapping[str, Any], overrides: Mapping[str, Any], where: str) -> dict:
     """Recursively merge ``overrides`` into ``defaults``; unknown keys raise ConfigError naming ``where``."""
     merged = copy.deepcopy(dict(defaults))

@@ -26,12 +26,13 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 import matchers
+from matchers.base import DeviceError, check_device
 from matchers.candidates import nearest_neighbors
 from matchers.protocol import RANSAC_THRESHOLD
 from matchers.pruner import PAPER_PROTOCOL, ransac_filter
 
 from .. import match as match_stage
-from .machine import DeviceError, check_device, machine, synchronize
+from .machine import machine, synchronize
 from ..formats.io import write_pairs
 
 MATCHERS = ["nearest_neighbor", "cne", "oanet", "lecot"]

@@ -8,21 +8,6 @@ from pathlib import Path
 import cv2
 import torch
 
-from matchers.base import UserError
-
-
-class DeviceError(UserError, RuntimeError):
-    """The requested device is not usable here."""
-
-
-def check_device(device: str) -> torch.device:
-    """The torch device for ``device``; DeviceError when CUDA is asked for without a GPU."""
-    if device == "cuda" and not torch.cuda.is_available():
-        built = "with" if torch.version.cuda else "without"
-        raise DeviceError(f"--device cuda: no CUDA GPU is available (torch {torch.__version__} was built {built} "
-                          "CUDA, torch.cuda.is_available() is False); run with --device cpu")
-    return torch.device(device)
-
 
 def synchronize(device: torch.device) -> None:
     if device.type == "cuda":

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from matchers.base import DeviceError, check_device
 from matchers.lecot import LeCoT
 from matchers.protocol import RATIO_THRESHOLD
 from matchers.side import CUES
@@ -381,11 +382,13 @@ def validate_and_select(state: State, a, val_pairs: list[dict], log: Log, record
             + f"(best {a.val_metric} {100 * state.best:.2f})")
 
 
-def check_device(a) -> None:
-    """Refuse ``--device cuda`` without a GPU and CPU ``--amp`` without bf16 units, naming the option."""
-    if a.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda was requested but no CUDA GPU is available (torch.cuda.is_available() "
-                         "is False); use --device cpu")
+def check_options(a) -> None:
+    """Refuse ``--device cuda`` without a GPU, CPU ``--amp`` without bf16 units and ``--init`` with ``--resume``,
+    naming the option."""
+    try:
+        check_device(a.device)
+    except DeviceError as err:
+        raise SystemExit(str(err)) from None
     if a.amp and a.device == "cpu" and not cpu_has_bf16():
         raise SystemExit("--amp on --device cpu needs a CPU with bf16 units (AVX512-BF16 or AMX); this one has "
                          "none, so train in fp32 (drop --amp)")
@@ -463,7 +466,7 @@ def parse_args(argv=None):
 
 def train(a) -> dict:
     """Run training; returns a summary dict (iterations done, best validation score, wall time, early stop)."""
-    check_device(a)
+    check_options(a)
     if a.threads:
         torch.set_num_threads(a.threads)
     device = torch.device(a.device)
