@@ -35,6 +35,7 @@ from ..datasets.strecha import load_scene
 from ..formats.io import write_query_list
 from .machine import machine
 from .peer import PEER_PACKAGE, git_commit, load_hloc
+from .tables import machine_line, markdown_table
 
 DEFAULT_SCENE = Path(__file__).resolve().parents[3] / "shared" / "data" / "strecha" / "fountain-P11"
 STAGES = ("extract", "pairs_db", "match_db", "triangulate", "pairs_loc", "match_loc", "localize")
@@ -148,22 +149,15 @@ def _format_summary(acc: dict, thresholds) -> str:
 
 def markdown(result: dict) -> str:
     """The run as a markdown section for docs/benchmarks.md."""
-    m, r = result["machine"], result["result"]
+    r = result["result"]
     lines = [f"## End to end vs hloc, {result['date']}", "", f"`{result['command']}`", "",
-             f"- machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} with {m['threads']} "
-             f"threads; load average at start {', '.join(f'{x:.2f}' for x in m['load_average'] or [])}, end "
-             f"{', '.join(f'{x:.2f}' for x in result['load_average_end'])}; OMP_WAIT_POLICY "
-             f"{result['threads']['omp_wait_policy'] or 'unset'}",
+             f"{machine_line(result)}; OMP_WAIT_POLICY {result['threads']['omp_wait_policy'] or 'unset'}",
              f"- hloc checkout: `{result['hloc']}` ({result['hloc_commit'] or 'commit unknown'})",
-             f"- split: {result['split']}", "",
-             "| round | side | total s | " + " | ".join(STAGES) + " | accuracy |",
-             "|---|---|---|" + "---|" * len(STAGES) + "---|"]
-    for i in range(len(r["x_hloc_per_round"])):
-        for side in ("project", "hloc"):
-            run = r["runs"][side][i]
-            lines.append(f"| {i} | {side} | {run['total_s']:.1f} | "
-                         + " | ".join(f"{run['stages_s'][s]:.1f}" for s in STAGES)
-                         + f" | {_format_summary(run['accuracy'], result['thresholds'])} |")
+             f"- split: {result['split']}", ""]
+    runs = [(i, side, r["runs"][side][i]) for i in range(len(r["x_hloc_per_round"])) for side in ("project", "hloc")]
+    lines += markdown_table(["round", "side", "total s", *STAGES, "accuracy"],
+                            [[i, side, f"{run['total_s']:.1f}", *(f"{run['stages_s'][s]:.1f}" for s in STAGES),
+                              _format_summary(run["accuracy"], result["thresholds"])] for i, side, run in runs])
     lines += ["", f"Project / hloc wall time per round: {', '.join(f'{x:.2f}' for x in r['x_hloc_per_round'])} "
               f"(median **{r['x_hloc_median']:.2f}x**)."]
     return "\n".join(lines) + "\n"

@@ -33,6 +33,7 @@ from matchers.pruner import PAPER_PROTOCOL, ransac_filter
 
 from .. import match as match_stage
 from .machine import machine, synchronize
+from .tables import loads, markdown_table
 from ..formats.io import write_pairs
 
 MATCHERS = ["nearest_neighbor", "cne", "oanet", "lecot"]
@@ -371,8 +372,7 @@ def markdown(result: dict) -> str:
              f"- machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, device `{m['device']}`"
              + (f" ({m['gpu']})" if m.get("gpu") else "") + f", torch {m['torch']} with {m['threads']} threads, "
              f"pycolmap {m['pycolmap']}, OpenCV {m['opencv']}, Python {m['python']}",
-             f"- load average at start / end: {', '.join(f'{x:.2f}' for x in m['load_average'] or [])} / "
-             f"{', '.join(f'{x:.2f}' for x in result['load_average_end'] or [])}",
+             f"- load average at start / end: {loads(m['load_average'])} / {loads(result['load_average_end'])}",
              "- GEMM (fp32 `torch.matmul`, best of " + str(result["gemm_repeats"]) + "): "
              + ", ".join(f"{k}: {v / 1e9:.1f} GFLOP/s" for k, v in g["rates_flops"].items())
              + f"; floor rate = best = **{g['best_flops'] / 1e9:.1f} GFLOP/s**",
@@ -380,49 +380,54 @@ def markdown(result: dict) -> str:
              f"- synthetic pairs: {IMAGE_SIZE[0]:.0f}x{IMAGE_SIZE[1]:.0f}, f = {FOCAL:.0f} px, "
              f"{INLIER_RATIO:.0%} inliers, descriptors make the 1-NN candidate the true one; K given; "
              "pruners run random weights (speed only)", "",
-             "### Matchers (N keypoints per image = N candidates)", "",
-             "| matcher | N | ms/pair, 1 per forward | ms/pair, batched (B) | GFLOP/pair | floor ms | x floor (1 / B) "
-             "| peak MiB (1 / B) | net MiB |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for r in result["matchers"]:
-        s, b = r["single"], r["batched"]
-        lines.append(f"| {r['matcher']} | {r['n']} | {_fmt(s['ms_per_pair'])} | {_fmt(b['ms_per_pair'])} "
-                     f"({b['batch']}) | {_fmt(s['gflop_per_pair'], 2)} | {_fmt(s['floor_ms'])} | "
-                     f"{_fmt(s['x_floor'], 2)} / {_fmt(b['x_floor'], 2)} | {_fmt(s['peak_mib'])} / "
-                     f"{_fmt(b['peak_mib'])} | {_fmt(r.get('net_peak_mib'))} |")
+             "### Matchers (N keypoints per image = N candidates)", ""]
+    lines += markdown_table(["matcher", "N", "ms/pair, 1 per forward", "ms/pair, batched (B)", "GFLOP/pair",
+                             "floor ms", "x floor (1 / B)", "peak MiB (1 / B)", "net MiB"],
+                            [_matcher_cells(r) for r in result["matchers"]])
     lines += ["", "### Classical reference: essential-matrix RANSAC on the same 1-NN candidates", "",
               f"`matchers.pruner.ransac_filter`, threshold {RANSAC_THRESHOLD} (calibrated units, "
               f"{RANSAC_THRESHOLD * FOCAL:.1f} px); OpenCV `findEssentialMat` (prob 0.999, its default "
-              "1000 iterations), pycolmap `estimate_essential_matrix` (default RANSACOptions).", "",
-              "| method | N | ms | inliers | true inliers found |", "|---|---|---|---|---|"]
-    for r in result.get("ransac", []):
-        lines.append(f"| {r['method']} | {r['n']} | {_fmt(r['ms'])} | {r['inliers']} | "
-                     f"{r['true_found']} / {r['true_inliers']} |")
+              "1000 iterations), pycolmap `estimate_essential_matrix` (default RANSACOptions).", ""]
+    lines += markdown_table(["method", "N", "ms", "inliers", "true inliers found"],
+                            [[r["method"], r["n"], _fmt(r["ms"]), r["inliers"],
+                              f"{r['true_found']} / {r['true_inliers']}"] for r in result.get("ransac", [])])
     s = result.get("match_stage", {"features": "not run (--matchers-only)", "rows": []})
     lines += ["", f"### Match stage end to end (`match.main`, h5 read to h5 write): {s['features']}, "
-              f"all {s['rows'][0]['pairs'] if s['rows'] else 0} pairs", "",
-              "| matcher | pairs/s, 1 pair at a time | pairs/s, batched (batch_size) | speed-up | same matches0 "
-              "| matches/pair |", "|---|---|---|---|---|---|"]
-    for r in s["rows"]:
-        same = f"**no**: {r['matches0_differing']} of {r['matches0_entries']} entries differ"
-        lines.append(f"| {r['matcher']} | {_fmt(r['pairs_per_s_single'], 2)} | {_fmt(r['pairs_per_s_batched'], 2)} "
-                     f"({r['batch_size']}) | {_fmt(r['speedup'], 2)} | {'yes' if r['same_matches0'] else same} "
-                     f"| {_fmt(r['matches_per_pair'])} |")
+              f"all {s['rows'][0]['pairs'] if s['rows'] else 0} pairs", ""]
+    lines += markdown_table(["matcher", "pairs/s, 1 pair at a time", "pairs/s, batched (batch_size)", "speed-up",
+                             "same matches0", "matches/pair"], [_match_stage_cells(r) for r in s["rows"]])
     if result.get("lecot_profile"):
-        lines += ["", f"### Where LeCoT's time goes (N = {result['lecot_profile_n']}, torch.profiler self time)", "",
-                  "| op | calls | self ms | share |", "|---|---|---|---|"]
-        lines += [f"| `{p['op']}` | {p['calls']} | {_fmt(p['self_ms'])} | {p['share']:.0%} |"
-                  for p in result["lecot_profile"]]
+        lines += ["", f"### Where LeCoT's time goes (N = {result['lecot_profile_n']}, torch.profiler self time)", ""]
+        lines += markdown_table(["op", "calls", "self ms", "share"],
+                                [[f"`{p['op']}`", p["calls"], _fmt(p["self_ms"]), f"{p['share']:.0%}"]
+                                 for p in result["lecot_profile"]])
     if result.get("thread_scaling"):
         lines += ["", f"### Threads (LeCoT N = {result['lecot_profile_n']}; floor from the 2048³ GEMM rate at each "
-                  "thread count)", "", "| threads | GEMM GFLOP/s | LeCoT ms | x floor |", "|---|---|---|---|"]
-        lines += [f"| {r['threads']} | {_fmt(r['gemm_gflops'])} | {_fmt(r['lecot_ms'])} | {_fmt(r['x_floor'], 2)} |"
-                  for r in result["thread_scaling"]]
+                  "thread count)", ""]
+        lines += markdown_table(["threads", "GEMM GFLOP/s", "LeCoT ms", "x floor"],
+                                [[r["threads"], _fmt(r["gemm_gflops"]), _fmt(r["lecot_ms"]), _fmt(r["x_floor"], 2)]
+                                 for r in result["thread_scaling"]])
     if result.get("targets"):
-        lines += ["", "### Targets", "", "| target | measured | met |", "|---|---|---|"]
-        lines += [f"| {t['target']} | {t['measured']} | {'yes' if t['met'] else '**no**'} |"
-                  for t in result["targets"]]
+        lines += ["", "### Targets", ""]
+        lines += markdown_table(["target", "measured", "met"], [[t["target"], t["measured"],
+                                                                 "yes" if t["met"] else "**no**"]
+                                                                for t in result["targets"]])
     return "\n".join(lines) + "\n"
+
+
+def _matcher_cells(r: dict) -> list[str]:
+    """A matcher's row of the matchers table: one pair per forward, then batched (``/`` between the two)."""
+    s, b = r["single"], r["batched"]
+    return [r["matcher"], r["n"], _fmt(s["ms_per_pair"]), f"{_fmt(b['ms_per_pair'])} ({b['batch']})",
+            _fmt(s["gflop_per_pair"], 2), _fmt(s["floor_ms"]), f"{_fmt(s['x_floor'], 2)} / {_fmt(b['x_floor'], 2)}",
+            f"{_fmt(s['peak_mib'])} / {_fmt(b['peak_mib'])}", _fmt(r.get("net_peak_mib"))]
+
+
+def _match_stage_cells(r: dict) -> list[str]:
+    """A matcher's row of the match-stage table."""
+    same = f"**no**: {r['matches0_differing']} of {r['matches0_entries']} entries differ"
+    return [r["matcher"], _fmt(r["pairs_per_s_single"], 2), f"{_fmt(r['pairs_per_s_batched'], 2)} ({r['batch_size']})",
+            _fmt(r["speedup"], 2), "yes" if r["same_matches0"] else same, _fmt(r["matches_per_pair"])]
 
 
 def targets(result: dict) -> list[dict]:

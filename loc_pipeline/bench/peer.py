@@ -31,6 +31,7 @@ import matchers
 from matchers.candidates import candidate_mask, nearest_neighbors
 
 from .machine import machine
+from .tables import machine_line, markdown_table
 
 PEER_PACKAGE = "_peer_hloc"
 DEFAULT_IMAGES = Path(__file__).resolve().parents[3] / "shared" / "data" / "strecha" / "fountain-P11" / "images"
@@ -127,21 +128,18 @@ def measure(funcs: dict, descriptors: dict, repeats: int, log) -> dict:
 
 def markdown(result: dict) -> str:
     """The run as a markdown section for docs/benchmarks.md."""
-    m, r = result["machine"], result["result"]
-    lines = [f"## NN kernel vs hloc, {result['date']}", "", f"`{result['command']}`", "",
-             f"- machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} with {m['threads']} "
-             f"threads; load average at start {', '.join(f'{x:.2f}' for x in m['load_average'] or [])}, end "
-             f"{', '.join(f'{x:.2f}' for x in result['load_average_end'])}",
+    r = result["result"]
+    lines = [f"## NN kernel vs hloc, {result['date']}", "", f"`{result['command']}`", "", machine_line(result),
              f"- hloc checkout: `{result['hloc']}` ({result['hloc_commit'] or 'commit unknown'})",
              f"- features: {result['features']}; {r['pairs']} pairs x {r['repeats']} interleaved repeats; ratio "
-             f"{result['ratio']} + mutual check", "",
-             "| contender | median ms/pair | min ms/pair | x hloc (median of per-round ratios) | x GEMM floor "
-             "| CPU ms/pair (all threads) | pairs with hloc's matches |", "|---|---|---|---|---|---|---|"]
-    for k in r["ms_median"]:
-        same = f"{r['identical_pairs'][k]} / {r['pairs']}" if k in r["identical_pairs"] else "–"
-        x = f"{r['x_hloc_median'][k]:.2f}" if k in r["x_hloc_median"] else "1"
-        lines.append(f"| {k} | {r['ms_median'][k]:.1f} | {r['ms_min'][k]:.1f} | {x} | {r['x_gemm_median'][k]:.2f} "
-                     f"| {r['cpu_ms_median'][k]:.1f} | {same} |")
+             f"{result['ratio']} + mutual check", ""]
+    lines += markdown_table(["contender", "median ms/pair", "min ms/pair", "x hloc (median of per-round ratios)",
+                             "x GEMM floor", "CPU ms/pair (all threads)", "pairs with hloc's matches"],
+                            [[k, f"{r['ms_median'][k]:.1f}", f"{r['ms_min'][k]:.1f}",
+                              f"{r['x_hloc_median'][k]:.2f}" if k in r["x_hloc_median"] else "1",
+                              f"{r['x_gemm_median'][k]:.2f}", f"{r['cpu_ms_median'][k]:.1f}",
+                              f"{r['identical_pairs'][k]} / {r['pairs']}" if k in r["identical_pairs"] else "–"]
+                             for k in r["ms_median"]])
     return "\n".join(lines) + "\n"
 
 

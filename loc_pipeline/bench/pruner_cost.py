@@ -34,6 +34,7 @@ from matchers.pruner import PAPER_PROTOCOL, WIDE_PROTOCOL
 from .kernels import Instrumented, gemm_rate
 from .machine import machine
 from .peer import DEFAULT_IMAGES
+from .tables import machine_line, markdown_table
 
 KINDS = {"ratio-mutual": {}, "wide": dict(WIDE_PROTOCOL), "nn": dict(PAPER_PROTOCOL)}
 STEPS = ("nearest_neighbors", "given", "normalize", "quantities", "network", "decide", "other")
@@ -111,21 +112,16 @@ def measure_one(name: str, kind: str, data: list[dict], repeats: int, floor_rate
 
 def markdown(result: dict) -> str:
     """The run as a markdown section for docs/benchmarks.md."""
-    m = result["machine"]
     lines = [f"## Pruner cost per pair on real features, {result['date']}", "", f"`{result['command']}`", "",
-             f"- machine: {m['cpu']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} with {m['threads']} "
-             f"threads; load average at start {', '.join(f'{x:.2f}' for x in m['load_average'] or [])}, end "
-             f"{', '.join(f'{x:.2f}' for x in result['load_average_end'])}; GEMM floor rate "
-             f"{result['gemm']['best_flops'] / 1e9:.1f} GFLOP/s; OMP_WAIT_POLICY "
-             f"{os.environ.get('OMP_WAIT_POLICY') or 'unset'}",
-             f"- {result['pairs']} pairs of {result['images']}, x {result['repeats']} repeats, one pair per forward", "",
-             "| keypoints | matcher | candidates | mean (range) | ms/pair | x floor (all / network) | "
-             + " | ".join(f"{s} ms" for s in STEPS) + " |", "|---|---|---|---|---|---|" + "---|" * len(STEPS)]
-    for r in result["rows"]:
-        lo, hi = r["candidates_range"]
-        lines.append(f"| {r['keypoints']} | {r['matcher']} | {r['kind']} | {r['candidates_mean']:.0f} ({lo}-{hi}) "
-                     f"| {r['ms_per_pair']:.1f} | {r['x_floor']:.2f} / {r['network_x_floor']:.2f} | "
-                     + " | ".join(f"{r['steps_ms'][s]:.1f}" for s in STEPS) + " |")
+             f"{machine_line(result)}; GEMM floor rate {result['gemm']['best_flops'] / 1e9:.1f} GFLOP/s; "
+             f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY') or 'unset'}",
+             f"- {result['pairs']} pairs of {result['images']}, x {result['repeats']} repeats, one pair per forward", ""]
+    lines += markdown_table(["keypoints", "matcher", "candidates", "mean (range)", "ms/pair", "x floor (all / network)",
+                             *(f"{s} ms" for s in STEPS)],
+                            [[r["keypoints"], r["matcher"], r["kind"],
+                              f"{r['candidates_mean']:.0f} ({r['candidates_range'][0]}-{r['candidates_range'][1]})",
+                              f"{r['ms_per_pair']:.1f}", f"{r['x_floor']:.2f} / {r['network_x_floor']:.2f}",
+                              *(f"{r['steps_ms'][s]:.1f}" for s in STEPS)] for r in result["rows"]])
     return "\n".join(lines) + "\n"
 
 

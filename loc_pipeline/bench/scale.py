@@ -31,6 +31,7 @@ import torch
 from .. import config, extract, match
 from ..datasets import synthetic
 from .machine import machine
+from .tables import markdown_table
 from ..formats.io import h5_differences, read_pairs, write_pairs
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -145,6 +146,15 @@ def plan(rows: list[dict], rates: dict) -> dict:
             "triangulate_s_per_db_image": tri_per_img, "localize_s_per_query": loc_per_query}
 
 
+def _run_cells(r: dict, local_total: dict) -> list:
+    """A run's row of the stage table: its seconds per stage, and against the local run of its size."""
+    ratio = r["stage_total_s"] / local_total[r["size"]] if r["size"] in local_total else None
+    same = "" if r["mode"] == "local" else ("yes" if r.get("identical_to_local") else "**no**")
+    return [r["size"], queries_for(r["size"]), r["db_pairs"], r["loc_pairs"], r["mode"],
+            *(f"{r['stages_s'][s]:.1f}" if r["stages_s"][s] is not None else "–" for s in STAGES),
+            f"{r['stage_total_s']:.1f}", f"{r['wall_s']:.1f}", "" if ratio is None else f"{ratio:.2f}×", same]
+
+
 def markdown(result: dict) -> str:
     m = result["machine"]
     lines = [f"## {result['date']} · {m['cpu']}, {m['logical_cpus']} logical CPUs",
@@ -152,25 +162,14 @@ def markdown(result: dict) -> str:
              f"{', '.join(f'{x:.1f}' for x in result['load_average_end'])})", "",
              f"Keypoints {result['keypoints']}, matcher `{result['matcher']}`. Seconds per stage from each run's "
              "manifest; *wall* is the whole subprocess (Ray's start included); memory is the driver's peak RSS "
-             "during the stage (Ray workers not included).", "",
-             "| db images | queries | db pairs | loc pairs | mode | " + " | ".join(STAGES) +
-             " | stages | wall | vs local | same files |",
-             "|" + "---|" * (len(STAGES) + 9)]
+             "during the stage (Ray workers not included).", ""]
     local_total = {r["size"]: r["stage_total_s"] for r in result["rows"] if r["mode"] == "local"}
-    for r in result["rows"]:
-        ratio = r["stage_total_s"] / local_total[r["size"]] if r["size"] in local_total else None
-        same = "" if r["mode"] == "local" else ("yes" if r.get("identical_to_local") else "**no**")
-        lines.append(f"| {r['size']} | {queries_for(r['size'])} | {r['db_pairs']} | {r['loc_pairs']} | "
-                     f"{r['mode']} | " + " | ".join(f"{r['stages_s'][s]:.1f}" if r['stages_s'][s] is not None
-                                                   else "–" for s in STAGES) +
-                     f" | {r['stage_total_s']:.1f} | {r['wall_s']:.1f} | "
-                     f"{'' if ratio is None else f'{ratio:.2f}×'} | {same} |")
-    lines += ["", "Peak driver RSS (MiB) per stage, local runs:", "",
-              "| db images | " + " | ".join(STAGES) + " |", "|" + "---|" * (len(STAGES) + 1)]
-    for r in result["rows"]:
-        if r["mode"] == "local":
-            lines.append(f"| {r['size']} | " + " | ".join(f"{r['peak_rss_mib'][s]:.0f}" if r['peak_rss_mib'][s]
-                                                        else "–" for s in STAGES) + " |")
+    lines += markdown_table(["db images", "queries", "db pairs", "loc pairs", "mode", *STAGES, "stages", "wall",
+                             "vs local", "same files"], [_run_cells(r, local_total) for r in result["rows"]])
+    lines += ["", "Peak driver RSS (MiB) per stage, local runs:", ""]
+    lines += markdown_table(["db images", *STAGES],
+                            [[r["size"], *(f"{r['peak_rss_mib'][s]:.0f}" if r["peak_rss_mib"][s] else "–"
+                                           for s in STAGES)] for r in result["rows"] if r["mode"] == "local"])
     rates = result["rates"]
     lines += ["", f"Rates at {rates['keypoints']} keypoints on {rates['images']} {rates['source']} "
               "(1 thread): extraction {:.2f} img/s".format(rates["extract_img_per_s"]) +
@@ -181,11 +180,10 @@ def markdown(result: dict) -> str:
     eff = p["efficiency_2_workers"]
     lines += ["", f"Aachen v1.1 ({a['db_images']} db images, {a['queries']} queries, {a['db_pairs']} + "
               f"{a['loc_pairs']} pairs), hours from these rates; K workers at the measured 2-worker efficiency "
-              f"({'–' if eff is None else f'{eff:.2f}'}) assumed to hold:", "",
-              "| stage | 1 worker | 2 workers | 8 workers | 32 workers |", "|---|---|---|---|---|"]
-    for stage, h in p["hours_1_worker"].items():
-        cells = [h] + [h / (k * (eff or 1.0)) for k in (2, 8, 32)]
-        lines.append(f"| {stage} | " + " | ".join(f"{c:.2f}" for c in cells) + " |")
+              f"({'–' if eff is None else f'{eff:.2f}'}) assumed to hold:", ""]
+    lines += markdown_table(["stage", "1 worker", "2 workers", "8 workers", "32 workers"],
+                            [[stage, *(f"{c:.2f}" for c in [h] + [h / (k * (eff or 1.0)) for k in (2, 8, 32)])]
+                             for stage, h in p["hours_1_worker"].items()])
     lines += ["", f"LeCoT on one GPU at the paper's 74 ms per pair (RTX 3090, not measured here): "
               f"{p['lecot_gpu_paper_hours']:.1f} h for the matching."]
     return "\n".join(lines) + "\n"
