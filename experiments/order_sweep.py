@@ -171,7 +171,7 @@ def main(argv=None) -> int:
         p.error(f"--orders {' '.join(fitted)}: fitted orders need --fit training dumps")
     if "recorded" in a.orders and a.model != "lecot":
         p.error("--orders recorded: only LeCoT's weights files record a fitted order")
-    matcher = pruner(a.model, a.weights, "wide", "residual_or_logit" if a.model == "lecot" else "residual")
+    matcher = pruner(a.model, a.weights, "wide", sets={"prosac_order": "decision"} if a.model == "lecot" else None)
     progress = not a.no_progress
     training = [rec for path in a.fit for rec in run_dump(a.model, matcher, path, progress, a.max_pairs)]
     scored = {path.name: run_dump(a.model, matcher, path, progress, a.max_pairs) for path in a.data}

@@ -2,8 +2,9 @@
 strict validation.
 
 A key that does not exist, a value of the wrong type or out of range raises ConfigError naming the key.
-The ``matcher`` section is validated against the chosen matcher's own ``default_conf``. ``MATCHER_CONFS``
-holds the named matcher sections that ``--matcher NAME`` selects, as hloc's ``match_features.confs``.
+The ``matcher`` section names a preset of :data:`matchers.presets.PRESETS` or a matcher module (whose
+``default_conf`` is its recommended configuration, the preset of the same name) and may override any of its keys;
+it is validated against the matcher's ``default_conf``. ``--matcher NAME`` replaces the section with that name.
 A YAML file may start from another one with ``extends: PATH`` (relative to its own folder): the base is applied
 first, then the file's own sections are merged into it key by key, except ``matcher``, which replaces the
 inherited matcher section as a whole (its keys depend on the matcher).
@@ -19,62 +20,16 @@ import yaml
 
 import matchers
 from matchers.base import ConfigError, check_types, merge_strict
-from matchers.protocol import RATIO_THRESHOLD
-from matchers.pruner import PAPER_PROTOCOL, WIDE_POST_STEP, WIDE_PROTOCOL
+from matchers.presets import PRESETS
 
 from . import extract, localization, retrieval, triangulate
 from .runtime import executor
 
 logger = logging.getLogger("loc_pipeline")
 
-_PRUNER_CANDIDATES = {"weights": "bundled", "ratio_threshold": RATIO_THRESHOLD, "do_mutual_check": True,
-                      "small_input": "nn"}
-_PAPER_CANDIDATES = {"weights": "bundled", **PAPER_PROTOCOL}
-_WIDE_CANDIDATES = {"weights": "bundled", **WIDE_PROTOCOL, **WIDE_POST_STEP, "small_input": "nn"}
-
-MATCHER_CONFS: dict[str, dict[str, Any]] = {
-    # hloc's NN-ratio: the 1-NN that pass Lowe's ratio test both ways and the mutual check (the default)
-    "NN-ratio": {"name": "nearest_neighbor", "ratio_threshold": RATIO_THRESHOLD, "distance_threshold": None,
-                 "do_mutual_check": True},
-    # hloc's NN-mutual: mutual nearest neighbours, no ratio test
-    "NN-mutual": {"name": "nearest_neighbor", "ratio_threshold": None, "distance_threshold": None,
-                  "do_mutual_check": True},
-    # the pruners' defaults: every 1-NN match up to ratio 0.95, no mutual check (the wide candidates), with side
-    # information (ratio, mutual flag, scale and orientation changes, recorded in the bundled *_wide.pth files);
-    # then PROSAC in the order of the network's confidence (LeCoT's: the fitted order lecot_wide.pth records); a set
-    # too small for the network is kept unpruned.
-    # Measured best on the real localization and pose sets (docs/results.md, "..., wide candidates", "The
-    # headroom above NN-ratio")
-    "lecot": {"name": "lecot", **_WIDE_CANDIDATES, "decision": "residual_or_logit", "prosac_order": "fitted"},
-    "oanet": {"name": "oanet", **_WIDE_CANDIDATES},
-    "cne": {"name": "cne", **_WIDE_CANDIDATES},
-    # the pruners on the NN-ratio matches (the defaults until 2026-12-19: what NN-ratio keeps, pruned; no
-    # post-step); LeCoT keeps a candidate by its residual to E or by its first-block logit
-    "lecot-ratio": {"name": "lecot", **_PRUNER_CANDIDATES, "decision": "residual_or_logit"},
-    "oanet-ratio": {"name": "oanet", **_PRUNER_CANDIDATES},
-    "cne-ratio": {"name": "cne", **_PRUNER_CANDIDATES},
-    # the papers' protocol: every 1-NN match, no matches for a set too small for the network; LeCoT's paper
-    # keeps a candidate by its residual to E alone
-    "lecot-paper": {"name": "lecot", **_PAPER_CANDIDATES, "decision": "residual"},
-    "oanet-paper": {"name": "oanet", **_PAPER_CANDIDATES},
-    "cne-paper": {"name": "cne", **_PAPER_CANDIDATES},
-    # AdaLAM's handcrafted filter of every 1-NN match by local affine models, on the features' scales and
-    # orientations, kornia's defaults (matchers.adalam): the no-weights alternative to a learned pruner
-    "AdaLAM": {"name": "adalam"},
-}
-"""Named matcher sections: ``--matcher NAME`` (or ``matcher_conf(NAME)``) starts the matcher section from one;
-the matcher's ``default_conf`` fills in the keys a preset leaves out, and ``--set matcher.KEY=VALUE`` overrides any."""
-
-MATCHER_ALIASES = {"nearest_neighbor": "NN-ratio", "adalam": "AdaLAM", "lecot-wide": "lecot", "oanet-wide": "oanet",
-                   "cne-wide": "cne"}
-"""Names that select a preset of another name: ``--matcher nearest_neighbor`` is the default NN-ratio; the
-``*-wide`` presets of 2026-12-17/18 became the pruners' defaults (without their 15-match floor)."""
-
-MATCHER_HELP = ("matcher preset, which replaces the config's matcher section: " + ", ".join(MATCHER_CONFS)
-                + "; 'nearest_neighbor' is NN-ratio (ratio 0.8 and mutual check, the default config's matcher), "
-                  "'NN-mutual' the mutual check alone, 'AdaLAM' (or 'adalam') kornia's AdaLAM filter; "
-                  "'lecot', 'oanet', 'cne' prune the wide candidates ('lecot-wide' etc. are the same), "
-                  "'lecot-ratio' etc. the NN-ratio matches (loc_pipeline.config.MATCHER_CONFS)")
+MATCHER_HELP = ("a matcher preset (" + ", ".join(PRESETS) + ") or a matcher module's name (its recommended "
+                "configuration: 'lecot' is the preset lecot; 'nearest_neighbor' alone is hloc's mutual check, "
+                "NN-mutual); it replaces the config's matcher section (matchers/presets.py)")
 
 DEFAULTS: dict[str, Any] = {
     "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},
@@ -82,7 +37,7 @@ DEFAULTS: dict[str, Any] = {
         "db": {"method": "auto", "num_matched": 20, "file": None},
         "loc": {"method": "auto", "num_matched": 50, "file": None},
     },
-    "matcher": dict(MATCHER_CONFS["NN-ratio"]),
+    "matcher": dict(PRESETS["NN-ratio"]),
     "match": {"batch_size": 1},
     "executor": dict(executor.DEFAULT_CONF),
     "retrieval": dict(retrieval.DEFAULT_CONF),
@@ -194,20 +149,41 @@ def validate(config: dict) -> dict:
         if not (isinstance(t, (list, tuple)) and len(t) == 2 and all(isinstance(x, (int, float)) and x > 0 for x in t)):
             raise ConfigError("config key 'evaluation.thresholds' must be null, 'aachen', 'paper' or a list of "
                               f"[metres, degrees], got {t!r}")
-    name = matcher.pop("name", DEFAULTS["matcher"]["name"])
-    cls = matchers.get(name)
-    resolved["matcher"] = {"name": name, **merge_strict(cls.default_conf, matcher, f"matcher ({name})")}
-    check_types(resolved["matcher"], cls.default_conf, "matcher")
+    resolved["matcher"] = resolve_matcher(matcher)
     return resolved
 
 
-def matcher_conf(preset: str) -> dict:
-    """A copy of the matcher section of ``preset`` (a name of ``MATCHER_CONFS`` or ``MATCHER_ALIASES``)."""
-    name = MATCHER_ALIASES.get(preset, preset)
-    if name not in MATCHER_CONFS:
-        raise ConfigError(f"unknown matcher preset '{preset}'; presets: {', '.join(MATCHER_CONFS)} "
-                          f"(and {', '.join(f'{a} = {b}' for a, b in MATCHER_ALIASES.items())})")
-    return copy.deepcopy(MATCHER_CONFS[name])
+def resolve_matcher(section: dict) -> dict:
+    """The matcher section with every key: its ``name`` (a preset or a matcher module; NN-ratio when absent) expanded
+    to the module's ``default_conf`` updated by the preset's keys, then by the section's own."""
+    section = dict(section)
+    name = section.pop("name", "NN-ratio")
+    if not isinstance(name, str):
+        raise ConfigError(f"config key 'matcher.name' must be a preset or a matcher name, got {name!r}")
+    keys = matcher_conf(name)
+    module = keys.pop("name")
+    cls = matchers.get(module)
+    conf = {"name": module, **merge_strict(merge_strict(cls.default_conf, keys, f"matcher ({name})"), section,
+                                           f"matcher ({name})")}
+    check_types(conf, cls.default_conf, "matcher")
+    return conf
+
+
+def preset_name(matcher: dict) -> str | None:
+    """The preset whose resolved section equals the resolved ``matcher`` section, if any (a run's label)."""
+    return next((name for name, keys in PRESETS.items()
+                 if keys["name"] == matcher["name"] and resolve_matcher(keys) == matcher), None)
+
+
+def matcher_conf(name: str) -> dict:
+    """A copy of the matcher section ``name`` stands for: a preset's (:data:`matchers.presets.PRESETS`), or
+    ``{'name': name}`` for a matcher module (its ``default_conf``)."""
+    if name in PRESETS:
+        return copy.deepcopy(PRESETS[name])
+    if name in matchers.available():
+        return {"name": name}
+    raise ConfigError(f"unknown matcher '{name}'; presets: {', '.join(PRESETS)}; matchers: "
+                      f"{', '.join(matchers.available())}")
 
 
 def read_file(path: Path) -> dict:

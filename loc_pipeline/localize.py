@@ -67,18 +67,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_weights(matcher: dict) -> None:
-    """Refuse a pruner whose weights file is absent before any stage runs, naming the option that sets it
-    (untrained weights only when asked for: ``--set matcher.weights=random``)."""
+    """Refuse a pruner whose weights file is absent, or contradicts the candidates the conf gives it, before any
+    stage runs, naming the option that sets it (untrained weights only when asked for:
+    ``--set matcher.weights=random``)."""
     import matchers
     from matchers.pruner import BUNDLED, MissingWeightsError, resolve_weights
     if matcher["name"] not in BUNDLED:
         return
-    path = resolve_weights(matcher["name"], {**matchers.get(matcher["name"]).default_conf, **matcher})
+    conf = {**matchers.get(matcher["name"]).default_conf, **matcher}
+    path = resolve_weights(matcher["name"], conf)
     if path is not None and not path.exists():
         raise MissingWeightsError(
             f"--set matcher.weights: {matcher['name']} has no weights at {path}; pass --set matcher.weights=FILE (an "
             "official model_best.pth or one from matchers.training.train), restore the bundled file, or pass "
             "--set matcher.weights=random to run it untrained on purpose")
+    matchers.get(matcher["name"])(conf)  # refuses a conf its weights contradict (candidates, side cues, order)
+
+
+def run_label(matcher: dict) -> str:
+    """The name a run goes by (its default output folder, its table's title): the preset its matcher section is, else
+    the matcher module's name."""
+    return config_mod.preset_name(matcher) or matcher["name"]
 
 
 def feature_tag(conf: dict) -> str:
@@ -216,7 +225,7 @@ def run(args: argparse.Namespace) -> dict:
     dataset = args.dataset or conf.get("dataset") or "synthetic"
     check_device(conf["device"], "--set device=")
     check_weights(conf["matcher"])
-    out = Path(args.outputs or Path("outputs") / dataset / conf["matcher"]["name"])
+    out = Path(args.outputs or Path("outputs") / dataset / run_label(conf["matcher"]))
     with lock.hold(out), executor.session(conf["executor"]):
         return run_locked(args, conf, dataset, out)
 
@@ -265,10 +274,9 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
                 all_conditions[f"{split.name}:{q}"] = split.conditions.get(q, "all")
             if len(splits) > 1:
                 tables.append(evaluate.format_table(ev["summary"], thr, split.name))
-    manifest = {"dataset": dataset, "config": conf, "versions": versions(), "timings_s": timings,
-                "peak_rss_mib": memory, "threads": match.thread_settings(),
-                "config_hash": config_hash(conf),
-                "command": " ".join(sys.argv)}
+    manifest = {"dataset": dataset, "matcher_preset": config_mod.preset_name(conf["matcher"]), "config": conf,
+                "versions": versions(), "timings_s": timings, "peak_rss_mib": memory,
+                "threads": match.thread_settings(), "config_hash": config_hash(conf), "command": " ".join(sys.argv)}
     if len(splits) == 1:
         manifest.update(next(iter(entries.values())))
     else:
@@ -282,7 +290,7 @@ def run_locked(args: argparse.Namespace, conf: dict, dataset: str, out: Path) ->
         manifest["evaluation"] = {"thresholds": [list(t) for t in thr], "summary": evaluations}
         if len(splits) == 1:
             tables.append(evaluate.format_table(next(iter(evaluations.values())), thr,
-                                                f"{dataset} · {conf['matcher']['name']}"))
+                                                f"{dataset} · {run_label(conf['matcher'])}"))
     atomic_write_json(out / "manifest.json", manifest)
     if tables:
         atomic_write_text(out / "table.md", "\n\n".join(tables) + "\n")

@@ -24,6 +24,7 @@ from .runtime.threads import cpu_threads
 
 import matchers
 from matchers.base import UserError
+from matchers.presets import PRESETS, preset
 
 from .runtime import executor as executor_mod, faults
 from .formats.h5store import H5Writer
@@ -308,13 +309,14 @@ def _cli() -> None:
     parser.add_argument("--pairs", type=Path, required=True)
     parser.add_argument("--features", type=Path, required=True)
     parser.add_argument("--matches", type=Path, required=True)
-    parser.add_argument("--matcher", default="nearest_neighbor")
+    parser.add_argument("--matcher", default="NN-ratio",
+                        help="a preset of matchers/presets.py or a matcher module's name (its default_conf)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--batch_size", type=int, default=1, help="pairs of equal shapes per forward")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    main({"name": args.matcher}, args.pairs, args.features, args.matches, args.overwrite,
-         batch_size=args.batch_size)
+    conf = preset(args.matcher) if args.matcher in PRESETS else {"name": args.matcher}
+    main(conf, args.pairs, args.features, args.matches, args.overwrite, batch_size=args.batch_size)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
-"""Matcher registry: every module ``matchers/<name>.py`` defines exactly one BaseModel subclass.
+"""Matcher registry: every module ``matchers/<name>.py`` defines exactly one BaseModel subclass, whose
+``default_conf`` is its recommended configuration; :mod:`matchers.presets` names it and its variants.
 
 ``get(name)`` follows hloc's ``dynamic_load`` rule, so hloc itself can load these modules, and
-``register_with_hloc()`` makes them visible to ``hloc.match_features``.
+``register_with_hloc()`` makes them and every preset visible to ``hloc.match_features``.
 """
 from __future__ import annotations
 
@@ -13,8 +14,8 @@ import types
 
 from .base import BaseModel, ConfigError
 
-_NOT_MATCHERS = {"base", "candidates", "estimators", "nets", "protocol", "pruner", "side", "training", "weights",
-                 "weights_download"}
+_NOT_MATCHERS = {"base", "candidates", "estimators", "nets", "presets", "protocol", "pruner", "side", "training",
+                 "weights", "weights_download"}
 
 
 def available() -> list[str]:
@@ -34,21 +35,28 @@ def get(name: str) -> type[BaseModel]:
 
 
 def register_with_hloc() -> bool:
-    """Make our pruners loadable by hloc: ``match_features.main({'model': {'name': 'lecot'}, ...})``.
+    """Make our matchers and presets loadable by hloc: ``match_features.main({'model': {'name': 'lecot'}, ...})``
+    runs what ``--matcher lecot`` runs, ``{'name': 'lecot_ratio'}`` the preset lecot-ratio (a preset's name in lower
+    case with '_' for '-', :func:`matchers.presets.hloc_name`).
 
-    hloc's ``dynamic_load`` wants a module ``hloc.matchers.<name>`` defining one subclass of *its*
-    BaseModel, so each pruner gets a thin adapter there that wraps our class. Returns False without hloc.
+    hloc's ``dynamic_load`` wants a module ``hloc.matchers.<name>`` defining one subclass of *its* BaseModel, so
+    each gets a thin adapter there that wraps our class, with the preset's keys as its ``default_conf``. hloc's own
+    ``nearest_neighbor`` is left alone (its confs are hloc's NN presets). Returns False without hloc.
     """
     try:
         import hloc.matchers as hloc_matchers
         from hloc.utils.base_model import BaseModel as HlocBaseModel
     except ImportError:
         return False
-    for name in available():
+    from .presets import PRESETS, hloc_name
+    sections = {name: {"name": name} for name in available()}
+    sections.update({hloc_name(p): section for p, section in PRESETS.items()})
+    for name, section in sections.items():
         module_name = f"{hloc_matchers.__name__}.{name}"
-        if name == "nearest_neighbor" or module_name in sys.modules:
+        if section["name"] == "nearest_neighbor" or module_name in sys.modules:
             continue
-        cls = get(name)
+        cls = get(section["name"])
+        keys = {k: v for k, v in section.items() if k != "name"}
         module = types.ModuleType(module_name, cls.__doc__)
 
         def _init(self, conf, _cls=cls):
@@ -58,7 +66,7 @@ def register_with_hloc() -> bool:
             return self.model(data)
 
         adapter = type(cls.__name__, (HlocBaseModel,), {
-            "__module__": module_name, "__doc__": cls.__doc__, "default_conf": dict(cls.default_conf),
+            "__module__": module_name, "__doc__": cls.__doc__, "default_conf": {**cls.default_conf, **keys},
             "required_inputs": list(cls.required_inputs), "_init": _init, "_forward": _forward})
         setattr(module, cls.__name__, adapter)
         sys.modules[module_name] = module

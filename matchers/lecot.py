@@ -23,32 +23,28 @@ ORDER_FEATURES = ("log_residual", "logit", "ratio", "mutual")
 class LeCoT(PrunerMatcher):
     """LeCoT's inlier decision, ``decision``:
 
-    - ``residual`` (the paper's rule): symmetric epipolar distance to the estimated E below
+    - ``residual`` (the paper's rule, ``lecot-paper``): symmetric epipolar distance to the estimated E below
       ``inlier_threshold`` (official 1e-4, ``GT_INLIER_THRESHOLD``). A wrong E discards every candidate of the pair.
     - ``logit``: the first block's refined logit over all N candidates above ``logit_threshold`` (0 by default),
       independent of E.
-    - ``residual_or_logit`` (default): either, so a pair with a wrong E keeps what the network trusts. Chosen on
-      the NN-ratio candidates on held-out KITTI-2 (``docs/results.md``, ``--only kitti2-pose`` and ``kitti2-night``).
+    - ``residual_or_logit`` (default): either, so a pair with a wrong E keeps what the network trusts
+      (``docs/results.md``).
 
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
 
     ``prosac_order``, the order the PROSAC post-step samples the kept candidates in (:attr:`Pruned.order`):
 
-    - ``decision`` (default): the confidence above.
+    - ``fitted`` (default): the linear score of :data:`ORDER_FEATURES` with the weights the weights file's
+      ``meta.order_weights`` records (``python -m matchers.training.fit_order``, a logistic regression on training
+      dumps; ``lecot.pth`` has them). A file without them, and random weights, are refused by name.
+    - ``decision``: the confidence above (the ``lecot-ratio`` and ``lecot-paper`` presets, whose files record no
+      fitted order).
     - ``mean``: the mean of the residual rule's and the logit rule's scores, whatever ``decision`` is (each score
-      0.5 at its ``inlier_threshold`` or ``logit_threshold``), so a candidate near ê *and* trusted by the network
-      comes first. It scores higher in relative pose on hard20 and KITTI-2 but localized fewer night queries within
-      (0.25 m, 2°) on the embedded scene and KITTI-2, so it is not the default (``matchers/weights/lecot.md``,
-      fourteenth session).
-    - ``fitted`` (the ``lecot`` preset's, on the wide candidates): the linear score of :data:`ORDER_FEATURES` with
-      the weights the weights file's ``meta.order_weights`` records (``python -m matchers.training.fit_order``, a
-      logistic regression on training dumps; ``lecot_wide.pth`` has them). Ahead of ``decision`` in relative pose
-      on hard20 and KITTI-2 and level with it in localization on the embedded scene, fountain-P11 and
-      Herz-Jesus-P8 (``matchers/weights/lecot.md``, fifteenth session). A file without them is refused by name.
+      0.5 at its ``inlier_threshold`` or ``logit_threshold``).
     """
 
     default_conf = {**PRUNER_CONF, "inlier_threshold": GT_INLIER_THRESHOLD, "decision": "residual_or_logit",
-                    "logit_threshold": 0.0, "prosac_order": "decision"}
+                    "logit_threshold": 0.0, "prosac_order": "fitted"}
     weights_name = "lecot"
 
     def _init(self, conf):
@@ -122,7 +118,10 @@ def order_features(out: dict, quantities: dict, inlier_threshold: float, logit_t
 
 def fitted_order_weights(path) -> dict[str, float]:
     """The ``fitted`` order's weights from weights file ``path``'s ``meta.order_weights``; a clear error without."""
-    recorded = read_meta(path).get("order_weights") if path is not None else None
+    if path is None:
+        raise ConfigError("lecot.prosac_order 'fitted' reads its weights from the weights file, and the weights are "
+                          "random: choose prosac_order 'decision' or 'mean'")
+    recorded = read_meta(path).get("order_weights")
     if not isinstance(recorded, dict) or sorted(recorded) != sorted(ORDER_FEATURES):
         raise ConfigError(f"lecot.prosac_order 'fitted' needs meta.order_weights ({', '.join(ORDER_FEATURES)}) in "
                           f"the weights file, and {path} has none: make one with python -m "

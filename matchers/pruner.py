@@ -7,13 +7,17 @@ network → inlier decision → optional RANSAC post-step (``ransac``: ``opencv`
 ``matching_scores0`` a confidence in [0, 1].
 
 The candidates are hloc's ``nearest_neighbor`` rule under the conf's ``ratio_threshold`` and
-``do_mutual_check`` (:func:`matchers.candidates.candidate_mask`): by default the 1-NN matches that pass Lowe's
-ratio test (0.8) in both directions and the mutual check, so the network prunes exactly what NN-ratio keeps.
-That is the localization protocol, measured best for it (``docs/results.md``). The papers' protocol feeds every
-1-NN match (``ratio_threshold: null``, ``do_mutual_check: false``, ``small_input: none``;
-``configs/aachen/sift_lecot_paper.yaml``). With fewer candidates than the network accepts (``net.min_points``),
-``small_input`` decides: ``"nn"`` returns them unpruned, ``"none"`` returns no matches. ``weights: bundled``
-loads the file selected for the kind of candidates the conf gives (``BUNDLED``).
+``do_mutual_check`` (:func:`matchers.candidates.candidate_mask`). The default (:data:`PRUNER_CONF`, each pruner's
+``default_conf``, the ``lecot``/``oanet``/``cne`` presets) gives the network every 1-NN match up to ratio 0.95
+without the mutual check, the wide candidates, and runs PROSAC after it. With fewer candidates than the network
+accepts (``net.min_points``), ``small_input`` decides: ``"nn"`` returns them unpruned, ``"none"`` returns no
+matches.
+
+Weights (:func:`resolve_weights`): ``weights: bundled`` loads the file of :data:`BUNDLED` for the conf's kind of
+candidates: ``<network>.pth`` for the wide candidates, ``<network>_ratio.pth`` for NN-ratio's matches,
+``<network>_1nn.pth`` for every 1-NN match; any other candidate rule has no bundled file and is refused. A weights
+file records the candidates and side cues it is for (``meta.candidates``, ``meta.side``), and a conf that
+contradicts them is refused with the name of the preset that fits the file.
 """
 from __future__ import annotations
 
@@ -29,7 +33,8 @@ from .candidates import Candidates, candidate_mask, nearest_neighbors
 from .estimators import ransac_filter
 from .nets.geometry import normalize_keypoints, pseudo_intrinsics
 from .nets._checkpoint import read_meta
-from .protocol import RANSAC_THRESHOLD, RATIO_THRESHOLD, WIDE_RATIO_THRESHOLD
+from .presets import CANDIDATE_KINDS, PRESETS
+from .protocol import RANSAC_THRESHOLD, WIDE_RATIO_THRESHOLD
 from .side import candidate_quantities, check_side, needs_geometry, num_channels, side_channels
 from .weights_download import official_weights
 
@@ -41,47 +46,87 @@ POST_STEPS = ("opencv", "pycolmap", "prosac", "magsac")
 
 PRUNER_CONF = {
     "weights": "bundled",
-    "ratio_threshold": RATIO_THRESHOLD,
-    "do_mutual_check": True,
+    "ratio_threshold": WIDE_RATIO_THRESHOLD,
+    "do_mutual_check": False,
     "small_input": "nn",
-    "ransac": None,
+    "ransac": "prosac",
     "ransac_threshold": RANSAC_THRESHOLD,
     "min_matches": 0,
     "amp": False,
     "side": None,
 }
-"""``side``: the side cues fed to the network (``matchers.side``), e.g. ``[ratio, mutual]``; null takes those the
+"""The keys every pruner's ``default_conf`` starts from: the wide candidates, then PROSAC in the network's order.
+``side``: the side cues fed to the network (``matchers.side``), e.g. ``[ratio, mutual]``; null takes those the
 weights file records (``meta.side``), none for a file that records none. ``min_matches``: a pair that keeps fewer
 matches (after the post-step) keeps none, as COLMAP's two-view verification drops a pair under its
-``min_num_inliers`` (15), for pairs that do not overlap, where a pruner of wide candidates without a post-step
-keeps a few wrong matches that localization would pool."""
+``min_num_inliers`` (15); 0 by default, since that floor left queries without a pose (``docs/results.md``)."""
 
 BUNDLED = {
-    "lecot": {"ratio-mutual": "lecot.pth", "nn": "lecot.pth", "wide": "lecot_wide.pth"},
-    "oanet": {"ratio-mutual": "oanet.pth", "nn": "oanet_1nn.pth", "wide": "oanet_wide.pth"},
-    "cne": {"ratio-mutual": "cne.pth", "nn": "cne_1nn.pth", "wide": "cne_wide.pth"},
+    "lecot": {"wide": "lecot.pth", "ratio-mutual": "lecot_ratio.pth", "nn": "lecot_ratio.pth"},
+    "oanet": {"wide": "oanet.pth", "ratio-mutual": "oanet_ratio.pth", "nn": "oanet_1nn.pth"},
+    "cne": {"wide": "cne.pth", "ratio-mutual": "cne_ratio.pth", "nn": "cne_1nn.pth"},
 }
-"""The bundled file of each network for each kind of candidates: ``ratio-mutual`` where the pruner is given the
-NN-ratio matches (the ``*-ratio`` presets), ``nn`` where it sees every 1-NN match (the papers), ``wide`` every 1-NN
-match up to ratio 0.95 (the pruners' default presets; ``lecot_wide.pth``, ``oanet_wide.pth`` and ``cne_wide.pth``,
-trained with the side cues they record). A network whose weights won on two kinds (model cards in
-``matchers/weights/``) has one file for both."""
+"""``weights: bundled``: the file of ``matchers/weights/`` for the network and the conf's kind of candidates
+(:func:`candidate_kind`). ``<network>.pth`` is for the wide candidates (the ``lecot``, ``oanet``, ``cne`` presets),
+``<network>_ratio.pth`` for NN-ratio's matches (``*-ratio``), ``<network>_1nn.pth`` for every 1-NN match
+(``*-paper``); LeCoT's ``_ratio`` file was chosen for both of the last two. Each file's ``meta.candidates`` says which
+kinds it is for."""
+
+def candidate_kind(conf: dict) -> str | None:
+    """The kind of candidates (a key of :data:`matchers.presets.CANDIDATE_KINDS`: ``wide``, ``ratio-mutual``,
+    ``nn``) whose rule the conf's ``ratio_threshold`` and ``do_mutual_check`` are; None for any other rule."""
+    rule = {k: conf.get(k, PRUNER_CONF[k]) for k in ("ratio_threshold", "do_mutual_check")}
+    return next((kind for kind, kind_rule in CANDIDATE_KINDS.items() if kind_rule == rule), None)
 
 
-def candidate_kind(conf: dict) -> str:
-    """The kind of candidates a conf gives the network: ``nn`` (every 1-NN match), ``wide`` (the ratio test at
-    ``WIDE_RATIO_THRESHOLD`` or looser, no mutual check) or ``ratio-mutual`` (any other pre-filter)."""
-    ratio, mutual = conf.get("ratio_threshold"), conf.get("do_mutual_check")
-    if not ratio and not mutual:
-        return "nn"
-    if ratio and ratio >= WIDE_RATIO_THRESHOLD and not mutual:
-        return "wide"
-    return "ratio-mutual"
-
-
-def bundled_weights(name: str, candidates: str = "ratio-mutual") -> Path:
-    """Path of the bundled weights of ``name`` selected for ``candidates`` (``ratio-mutual``, ``nn``, ``wide``)."""
+def bundled_weights(name: str, candidates: str = "wide") -> Path:
+    """Path of the bundled weights of network ``name`` for the kind of ``candidates`` (:data:`BUNDLED`)."""
     return WEIGHTS_DIR / BUNDLED[name][candidates]
+
+
+def fitting_preset(name: str, kind: str) -> str:
+    """The preset of network ``name`` whose candidates are of ``kind``."""
+    return next(p for p, section in PRESETS.items()
+                if section["name"] == name and candidate_kind({**PRUNER_CONF, **section}) == kind)
+
+
+def _rule_text(rule: dict) -> str:
+    """``ratio_threshold R, do_mutual_check B`` of a conf or a candidate rule."""
+    ratio, mutual = rule["ratio_threshold"], rule["do_mutual_check"]
+    return (f"ratio_threshold {ratio if ratio is not None else 'null'}, "
+            f"do_mutual_check {'true' if mutual else 'false'}")
+
+
+class CandidatesMismatchError(UserError, ValueError):
+    """A conf whose candidate rule is not the one its weights were trained for, or has no bundled weights."""
+
+
+def no_bundled_weights(name: str, conf: dict) -> CandidatesMismatchError:
+    """The error for ``weights: bundled`` with a candidate rule none of the bundled files was trained on."""
+    fits = ", ".join(f"{fitting_preset(name, k)} ({_rule_text(rule)})" for k, rule in CANDIDATE_KINDS.items())
+    return CandidatesMismatchError(
+        f"{name}: no bundled weights were trained on the candidates {_rule_text(conf)}; the bundled files fit the "
+        f"presets {fits}: use one of them, or set {name}.weights to a file trained on these candidates")
+
+
+def recorded_kinds(path: Path | None) -> list[str]:
+    """The kinds of candidates weights file ``path`` records that it is for (``meta.candidates``, one kind or a
+    list); empty for a file that records none (the authors' files)."""
+    recorded = read_meta(path).get("candidates") if path is not None and path.exists() else None
+    kinds = [recorded] if isinstance(recorded, str) else list(recorded or [])
+    return [k for k in kinds if k in CANDIDATE_KINDS]
+
+
+def check_candidates(name: str, conf: dict, path: Path | None) -> None:
+    """Refuse a conf whose candidate rule is none of those weights file ``path`` is for (:func:`recorded_kinds`),
+    naming the preset that fits the file; a file that records none is taken as it is."""
+    kinds = recorded_kinds(path)
+    if kinds and candidate_kind(conf) not in kinds:
+        preset = fitting_preset(name, kinds[0])
+        raise CandidatesMismatchError(
+            f"{name}: {path} was trained on the {kinds[0]} candidates ({_rule_text(CANDIDATE_KINDS[kinds[0]])}), the "
+            f"conf gives {_rule_text(conf)}: use --matcher {preset} (matcher name '{preset}' in a config file), or "
+            "weights trained on these candidates")
 
 
 OFFICIAL_WEIGHTS = {
@@ -101,7 +146,10 @@ def resolve_weights(name: str, conf: dict) -> Path | None:
     if weights == "random":
         return None
     if weights == "bundled":
-        return bundled_weights(name, candidate_kind(conf))
+        kind = candidate_kind(conf)
+        if kind is None:
+            raise no_bundled_weights(name, conf)
+        return bundled_weights(name, kind)
     official = OFFICIAL_WEIGHTS.get(name, {})
     if isinstance(weights, str) and weights in official:
         return official_weights(official[weights])
@@ -131,19 +179,6 @@ def weights_sha256(name: str, conf: dict) -> str | None:
     return _file_sha256(str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino)
 
 
-PAPER_PROTOCOL = {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none"}
-"""The candidate settings of the pruners' papers (every 1-NN match), as opposed to the localization presets."""
-
-WIDE_PROTOCOL = {"ratio_threshold": WIDE_RATIO_THRESHOLD, "do_mutual_check": False}
-"""The wide candidates: every 1-NN match up to the loose ratio, for a network that sees side information."""
-
-WIDE_POST_STEP = {"ransac": "prosac", "min_matches": 0}
-"""What the wide-candidate presets add after the network: PROSAC in the matcher's order (:attr:`Pruned.order`). No
-``min_matches`` floor: chosen against PROSAC with COLMAP's 15-match floor on the embedded scene, fountain-P11,
-Herz-Jesus-P8 and KITTI-2, where the floor left queries without a pose (``docs/results.md``, "… wide
-candidates")."""
-
-
 LOGIT_CUT_KEYS = {"lecot": "logit_threshold", "oanet": "inlier_threshold", "cne": "inlier_threshold"}
 """The conf key of each network's cut on its logit."""
 
@@ -153,10 +188,17 @@ class SideMismatchError(UserError, ValueError):
 
 
 def checked_sides(net: torch.nn.Module, side_channels: int, path) -> torch.nn.Module:
-    """``net`` as loaded from ``path`` if its side channels are those the conf's cues need, else a clear error."""
+    """``net`` as loaded from ``path`` if its side channels are those the conf's cues need, else a clear error naming
+    the cues the file records and the preset that fits it."""
     if net.side_channels != side_channels:
-        raise SideMismatchError(f"{path} has {net.side_channels} side-information channels, the conf's side cues "
-                                f"need {side_channels}: set 'side' to the cues the weights were trained with")
+        meta = read_meta(path)
+        recorded = f" (it records side {list(meta['side'])})" if meta.get("side") else ""
+        kinds = recorded_kinds(path)
+        preset = (f", or use the preset that fits it: --matcher {fitting_preset(meta['model'], kinds[0])}"
+                  if meta.get("model") in BUNDLED and kinds else "")
+        raise SideMismatchError(f"{path} has {net.side_channels} side-information channels{recorded}, the conf's side "
+                                f"cues need {side_channels}: set 'side' to the cues the weights were trained with, or "
+                                f"to null to take the file's{preset}")
     return net
 
 
@@ -216,6 +258,7 @@ class PrunerMatcher(BaseModel):
                 f"{self.weights_name}: no weights at {path}; set '{self.weights_name}.weights' to a checkpoint "
                 "(bundled, an official model_best.pth, or one from matchers.training.train) — or to 'random' "
                 "to run untrained on purpose")
+        check_candidates(self.weights_name, conf, path)
         self.side = self.resolve_side(conf, path)
         if needs_geometry(self.side):
             self.required_inputs += ["scales0", "scales1", "oris0", "oris1"]

@@ -21,7 +21,7 @@ def tiny(tmp_path_factory):
 def test_agreement_counts_every_candidate(tiny):
     """fp32 against fp32 agrees on all 2 × 128 candidates: the measure counts each candidate once."""
     pairs = tdata.read_pairs(tiny)
-    assert bench_amp.agreement(load_model("lecot").eval(), pairs, amp=(False, False)) == (256, 256, 0.0)
+    assert bench_amp.agreement(load_model("lecot-paper").eval(), pairs, amp=(False, False)) == (256, 256, 0.0)
 
 
 def test_without_bf16_units_the_bench_says_so(tiny, monkeypatch, capsys):

@@ -7,6 +7,7 @@ import torch
 import matchers
 from matchers.candidates import candidate_mask, nearest_neighbors, stored_candidate_mask
 from matchers.training import data as tdata
+from untrained import untrained
 
 
 def unit(*columns):
@@ -137,8 +138,8 @@ def test_every_user_keeps_the_same_candidates_on_the_reverse_ratio_case(ratio, m
     nn = matchers.get("nearest_neighbor")({"ratio_threshold": ratio, "do_mutual_check": mutual})(data)
     assert torch.equal(nn["matches0"][0], expected)
     for name in ("lecot", "oanet", "cne"):
-        pruner = matchers.get(name)({"weights": "random", "ratio_threshold": ratio, "do_mutual_check": mutual,
-                                     "small_input": "nn"}).eval()
+        pruner = matchers.get(name)(untrained(name, ratio_threshold=ratio, do_mutual_check=mutual,
+                                          small_input="nn", ransac=None)).eval()
         assert desc0.shape[-1] < pruner.net.min_points, "the pruner must pass its given set on unpruned"
         assert torch.equal(pruner(data)["matches0"][0], expected), name
         assert torch.equal(pruner.given(c)[0], keep), name
@@ -181,7 +182,7 @@ def test_viz_shows_the_candidates_the_pruner_is_given(ratio, mutual):
                   for i in "01")
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     pair = viz.PairData(("a.jpg", "b.jpg"), (None, None), feats, (K, K), (None, None))
-    model = matchers.get("lecot")({"weights": "random", "ratio_threshold": ratio, "do_mutual_check": mutual}).eval()
+    model = matchers.get("lecot")(untrained("lecot", ratio_threshold=ratio, do_mutual_check=mutual, ransac=None)).eval()
     keep = candidate_mask(c, ratio, None, mutual)[0].numpy()
     np.testing.assert_array_equal(viz.given_mask(model, pair), keep)
     stages = viz.lecot_stages(model, pair)

@@ -1,5 +1,5 @@
-"""Strict configuration: unknown keys, wrong types, out-of-range values are refused by name; matcher presets;
-config files that extend others; keys removed from the config."""
+"""Strict configuration: unknown keys, wrong types, out-of-range values are refused by name; config files that
+extend others; keys removed from the config. The presets themselves: tests/test_presets.py."""
 from pathlib import Path
 
 import pytest
@@ -7,7 +7,7 @@ import pytest
 import matchers
 from loc_pipeline import config
 from matchers.base import ConfigError
-from matchers.pruner import PAPER_PROTOCOL
+from test_presets import RESOLVED
 
 AACHEN = Path(__file__).resolve().parents[1] / "configs" / "aachen"
 
@@ -17,51 +17,6 @@ def test_set_override_and_matcher_preset():
     assert conf["matcher"]["ratio_threshold"] == 0.9 and conf["extract"]["max_keypoints"] == 1024
     conf = config.load(None, ["matcher.ratio_threshold=0.7"], matcher="NN-mutual")
     assert conf["matcher"]["ratio_threshold"] == 0.7, "--set overrides a key of the preset"
-
-
-def test_matcher_nearest_neighbor_is_the_default_nn_ratio():
-    default = config.load()["matcher"]
-    assert default == {"name": "nearest_neighbor", "ratio_threshold": 0.8, "distance_threshold": None,
-                       "do_mutual_check": True}
-    assert config.load(None, [], matcher="nearest_neighbor")["matcher"] == default
-    assert config.load(None, [], matcher="NN-ratio")["matcher"] == default
-    mutual = config.load(None, [], matcher="NN-mutual")["matcher"]
-    assert mutual == {**default, "ratio_threshold": None}
-
-
-@pytest.mark.parametrize("name", ["lecot", "oanet", "cne"])
-def test_pruner_presets_are_wide_ratio_and_paper_protocols(name):
-    """As hloc's presets differ from its models' default_conf, ``--matcher lecot`` is the wide candidates with the
-    post-step (for LeCoT in its fitted order), while ``{name: lecot}`` alone (the registry's default_conf) and
-    ``lecot-ratio`` prune the NN-ratio matches."""
-    default = {"name": name, **matchers.get(name).default_conf}
-    assert default["ratio_threshold"] == 0.8 and default["do_mutual_check"] and default["small_input"] == "nn"
-    assert config.load(None, [], matcher=f"{name}-ratio")["matcher"] == default
-    wide = {**default, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0,
-            **({"prosac_order": "fitted"} if name == "lecot" else {})}
-    assert config.load(None, [], matcher=name)["matcher"] == wide
-    assert config.load(None, [], matcher=f"{name}-wide")["matcher"] == wide
-    paper = config.load(None, [], matcher=f"{name}-paper")["matcher"]
-    expected = {**default, **PAPER_PROTOCOL, **({"decision": "residual"} if name == "lecot" else {})}
-    assert paper == expected
-    assert paper["ratio_threshold"] is None and paper["do_mutual_check"] is False and paper["small_input"] == "none"
-
-
-def test_every_registered_matcher_has_a_preset_and_presets_are_copies():
-    not_matchers = {"candidates", "protocol"}
-    names = set(config.MATCHER_CONFS) | set(config.MATCHER_ALIASES)
-    assert set(matchers.available()) - not_matchers <= names
-    for preset in config.MATCHER_CONFS:
-        assert config.validate({"matcher": config.matcher_conf(preset)})["matcher"]["name"] in matchers.available()
-    config.matcher_conf("lecot")["decision"] = "logit"
-    assert config.MATCHER_CONFS["lecot"]["decision"] == "residual_or_logit"
-
-
-def test_unknown_preset_is_refused_listing_the_presets():
-    with pytest.raises(ConfigError, match="unknown matcher preset 'nn-ratio'") as err:
-        config.load(None, [], matcher="nn-ratio")
-    for preset in config.MATCHER_CONFS:
-        assert preset in str(err.value)
 
 
 @pytest.mark.parametrize("override,message", [
@@ -125,33 +80,17 @@ BASE = {"dataset": "aachen",
         "evaluation": {"thresholds": "aachen"}}
 """The sections every Aachen config held before they shared configs/aachen/base.yaml."""
 
-PRUNER = {"weights": "bundled", "ratio_threshold": 0.8, "do_mutual_check": True, "small_input": "nn", "ransac": None}
-PAPER = {"weights": "bundled", "ratio_threshold": None, "do_mutual_check": False, "small_input": "none",
-         "ransac": None}
-WIDE = {**PRUNER, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac", "min_matches": 0}
-MATCHER = {
-    "sift_nn-ratio.yaml": ("NN-ratio", {"name": "nearest_neighbor", "ratio_threshold": 0.8, "do_mutual_check": True}),
-    "sift_nn-mutual.yaml": ("NN-mutual", {"name": "nearest_neighbor", "ratio_threshold": None,
-                                          "do_mutual_check": True}),
-    "sift_lecot.yaml": ("lecot", {"name": "lecot", **WIDE, "decision": "residual_or_logit", "inlier_threshold": 1e-4,
-                                  "prosac_order": "fitted"}),
-    "sift_lecot_wide.yaml": ("lecot-wide", {"name": "lecot", **WIDE, "decision": "residual_or_logit",
-                                            "inlier_threshold": 1e-4, "prosac_order": "fitted"}),
-    "sift_lecot_ratio.yaml": ("lecot-ratio", {"name": "lecot", **PRUNER, "decision": "residual_or_logit",
-                                              "inlier_threshold": 1e-4}),
-    "sift_lecot_paper.yaml": ("lecot-paper", {"name": "lecot", **PAPER, "decision": "residual",
-                                              "inlier_threshold": 1e-4}),
-    "sift_oanet.yaml": ("oanet", {"name": "oanet", **WIDE, "inlier_threshold": 0.0}),
-    "sift_cne.yaml": ("cne", {"name": "cne", **WIDE, "inlier_threshold": None}),
-}
-"""Each Aachen config's matcher section as it was written before, and the preset it equals."""
+MATCHER = {"sift_nn-ratio.yaml": "NN-ratio", "sift_nn-mutual.yaml": "NN-mutual", "sift_lecot.yaml": "lecot",
+           "sift_lecot_ratio.yaml": "lecot-ratio", "sift_lecot_paper.yaml": "lecot-paper", "sift_oanet.yaml": "oanet",
+           "sift_cne.yaml": "cne", "sift_adalam.yaml": "AdaLAM"}
+"""Each Aachen config and the preset its matcher section is."""
 
 
 @pytest.mark.parametrize("name", sorted(MATCHER))
 def test_aachen_configs_resolve_as_before(name):
-    preset, section = MATCHER[name]
+    preset = MATCHER[name]
     conf = config.load(AACHEN / name)
-    assert conf == config.validate({**BASE, "matcher": section})
+    assert conf == config.validate({**BASE, "matcher": RESOLVED[preset][0]})
     assert conf == config.load(AACHEN / "base.yaml", [], matcher=preset)
     assert conf["extract"]["descriptor_dtype"] == "float16" and conf["pairs"]["db"]["method"] == "covisibility"
     assert conf["localization"]["ransac_max_error"] == 12.0 and conf["evaluation"]["thresholds"] == "aachen"
@@ -191,7 +130,7 @@ def test_a_matcher_number_given_as_text_is_refused_by_name(preset, key):
     with pytest.raises(ConfigError, match=f"'matcher.{key}' must be a number, got 'abc'"):
         config.load(None, [f"matcher.{key}=abc"], matcher=preset)
     with pytest.raises(ConfigError, match=f"'{preset}.{key}' must be a number"):
-        matchers.get(preset)({key: "abc", "weights": "random"})
+        matchers.get(preset)({key: "abc", "weights": "random", "ransac": None})
     assert config.load(None, ["matcher.ratio_threshold=null"], matcher=preset)["matcher"]["ratio_threshold"] is None
 
 

@@ -11,7 +11,7 @@ import matchers
 from loc_pipeline import dump as tdump
 from matchers import estimators
 from matchers.base import ConfigError
-from matchers.pruner import PAPER_PROTOCOL
+from untrained import PAPER, untrained
 from matchers.training import data as tdata
 from matchers.training import evaluate as tev
 from matchers.training import metrics
@@ -119,7 +119,7 @@ def test_an_unknown_method_is_a_config_error_naming_the_choices():
     with pytest.raises(ConfigError, match="ransac"):
         estimators.fit_essential(x0, x1, "lmeds")
     with pytest.raises(ConfigError, match=r"lecot\.ransac.*prosac"):
-        matchers.get("lecot")({"weights": "random", "ransac": "usac"})
+        matchers.get("lecot")(untrained("lecot", ransac="usac"))
 
 
 @pytest.mark.parametrize("method", ["prosac", "magsac"])
@@ -134,7 +134,7 @@ def test_the_pruner_post_step_by_name_orders_by_the_decisions_confidence(method,
     data = {"keypoints0": kp[0], "keypoints1": kp[1], "descriptors0": d0, "descriptors1": d0.clone(),
             "image_size0": torch.tensor([[640.0, 480.0]]), "image_size1": torch.tensor([[640.0, 480.0]]),
             "K0": K_t, "K1": K_t}
-    model = matchers.get("oanet")({"weights": "random", **PAPER_PROTOCOL, "ransac": method}).eval()
+    model = matchers.get("oanet")(untrained("oanet", PAPER, ransac=method)).eval()
     confidence = torch.from_numpy(np.where(inlier, 0.9, 0.6) + np.linspace(0, 0.01, n)).float()[None]
     model.decide = lambda out: (torch.ones_like(confidence, dtype=torch.bool), confidence)
     calls = []

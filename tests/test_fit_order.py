@@ -57,7 +57,7 @@ def test_fitted_order_is_the_recorded_linear_score_and_keeps_the_decision(tmp_pa
     quantities = {"ratio": torch.rand(1, 6), "mutual": (torch.rand(1, 6) > 0.5).float()}
     out = {"logits": [logits, logits], "residuals": residuals}
     fitted = matchers.get("lecot")({"weights": str(path), "prosac_order": "fitted"})
-    default = matchers.get("lecot")({"weights": str(path)})
+    default = matchers.get("lecot")({"weights": str(path), "prosac_order": "decision"})
     keep, confidence = fitted.decide(out)
     assert all((a == b).all() for a, b in zip((keep, confidence), default.decide(out)))
     f = order_features(out, quantities, 1e-4)
@@ -70,7 +70,7 @@ def test_fitted_order_without_recorded_weights_names_the_file_and_the_tool(tmp_p
     with pytest.raises(ConfigError, match="fit_order") as err:
         matchers.get("lecot")({"weights": str(path), "prosac_order": "fitted"})
     assert str(path) in str(err.value) and "order_weights" in str(err.value)
-    with pytest.raises(ConfigError, match="fit_order"):
+    with pytest.raises(ConfigError, match="fitted.*random"):
         matchers.get("lecot")({"weights": "random", "prosac_order": "fitted"})
 
 

@@ -11,9 +11,11 @@ import torch
 import matchers
 from matchers.base import ConfigError
 from matchers.candidates import candidate_mask, nearest_neighbors
-from matchers.pruner import PAPER_PROTOCOL, MissingWeightsError
+from matchers.presets import NN_RATIO_CANDIDATES, PRESETS
+from matchers.pruner import MissingWeightsError
 from numerics import SCORE_TOL, assert_decisions_agree
 from test_candidates import candidate_pair_data, reverse_ratio_pairs
+from untrained import PAPER, untrained
 
 pytestmark = pytest.mark.numerics  # rerun under other kernels (tests/test_other_kernels.py)
 
@@ -33,7 +35,7 @@ def pair_data(n0, n1, batch=1, seed=0, size=(640.0, 480.0)):
 @pytest.fixture(scope="module")
 def random_models():
     torch.manual_seed(0)
-    return {name: matchers.get(name)({"weights": "random", **PAPER_PROTOCOL}).eval() for name in PRUNERS}
+    return {name: matchers.get(name)(untrained(name, PAPER)).eval() for name in PRUNERS}
 
 
 def test_registry_has_all_matchers():
@@ -49,7 +51,7 @@ def test_missing_weights_refuse_to_run(name, tmp_path):
 @pytest.mark.parametrize("name", PRUNERS)
 def test_unknown_key_is_refused(name):
     with pytest.raises(ConfigError, match="valid keys"):
-        matchers.get(name)({"weights": "random", "inlier_thresh": 0.1})
+        matchers.get(name)(untrained(name, inlier_thresh=0.1))
 
 
 @pytest.mark.parametrize("name", PRUNERS)
@@ -67,14 +69,14 @@ def test_small_inputs_give_valid_outputs(random_models, name, n0):
 
 
 def test_small_input_nn_fallback():
-    model = matchers.get("lecot")({"weights": "random", **PAPER_PROTOCOL, "small_input": "nn"}).eval()
+    model = matchers.get("lecot")(untrained("lecot", PAPER, small_input="nn")).eval()
     out = model(pair_data(10, 50))
     assert (out["matches0"] > -1).all()
 
 
 @pytest.mark.parametrize("name", PRUNERS)
-def test_default_candidates_are_the_nn_ratio_matches(name):
-    """Default protocol: the pruner is given exactly what NN-ratio (0.8, mutual) keeps, and passes a small set on.
+def test_the_ratio_presets_candidates_are_the_nn_ratio_matches(name):
+    """The ``-ratio`` presets give the pruner exactly what NN-ratio (0.8, mutual) keeps, and pass a small set on.
 
     On the reverse-ratio case a -> b passes its own ratio test and is mutual, but b's ratio fails: hloc's NN-ratio
     rejects it, and so must the pruner (a one-way ratio test with the mutual check would keep it)."""
@@ -82,10 +84,23 @@ def test_default_candidates_are_the_nn_ratio_matches(name):
     data = candidate_pair_data(desc0, desc1)
     nn_ratio = matchers.get("nearest_neighbor")({"ratio_threshold": 0.8, "do_mutual_check": True})(data)["matches0"]
     assert int(nn_ratio[0, 0]) == -1 and int(nn_ratio[0, 3]) == 2
-    out = matchers.get(name)({"weights": "random"}).eval()(data)
+    out = matchers.get(name)(untrained(name, NN_RATIO_CANDIDATES, ransac=None)).eval()(data)
     assert torch.equal(out["matches0"], nn_ratio)
-    mutual_only = matchers.get(name)({"weights": "random", "ratio_threshold": None}).eval()(data)
+    mutual_only = matchers.get(name)(untrained(name, ratio_threshold=None, do_mutual_check=True, ransac=None))
+    mutual_only = mutual_only.eval()(data)
     assert int(mutual_only["matches0"][0, 0]) == 0, "without the ratio test a -> b is mutual and kept"
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+def test_default_candidates_are_the_wide_ones(name):
+    """By default (the preset of the same name) the pruner is given every 1-NN match up to ratio 0.95 without the
+    mutual check: the candidate NN-ratio rejects by the reverse ratio and a one-way match are both given."""
+    model = matchers.get(name)(untrained(name, ransac=None)).eval()
+    assert (model.conf["ratio_threshold"], model.conf["do_mutual_check"]) == (0.95, False)
+    cands = nearest_neighbors(*reverse_ratio_pairs())
+    given = model.given(cands)
+    assert torch.equal(given, candidate_mask(cands, 0.95, None, mutual_check=False))
+    assert (given & ~candidate_mask(cands, 0.8, None, mutual_check=True)).any(), "wider than NN-ratio's matches"
 
 
 @pytest.mark.parametrize("name", PRUNERS)
@@ -109,7 +124,7 @@ def test_intrinsics_are_used_when_given(random_models):
 
 
 def test_ratio_prefilter_only_keeps_candidates_that_pass():
-    model = matchers.get("oanet")({"weights": "random", "ratio_threshold": 0.8, "small_input": "nn"}).eval()
+    model = matchers.get("oanet")(untrained("oanet", NN_RATIO_CANDIDATES, small_input="nn", ransac=None)).eval()
     data = pair_data(60, 60, seed=5)
     d0, d1 = data["descriptors0"].clone(), data["descriptors1"].clone()
     d1[:, :, :30] = torch.nn.functional.normalize(d0[:, :, :30] + 0.05 * torch.randn(1, 128, 30), dim=1)
@@ -156,7 +171,7 @@ def test_ransac_post_step_removes_planted_outliers(name, method):
     if method == "pycolmap":
         pytest.importorskip("pycolmap")
     data, inlier = planted_pair()
-    model = matchers.get(name)({"weights": "random", **PAPER_PROTOCOL, "ransac": method}).eval()
+    model = matchers.get(name)(untrained(name, PAPER, ransac=method)).eval()
     model.decide = lambda out: (torch.ones_like(out["residuals"], dtype=torch.bool),
                                 torch.full_like(out["residuals"], 0.5))
     cv2.setRNGSeed(0)
@@ -171,7 +186,7 @@ def test_min_matches_empties_a_pair_that_keeps_too_few(name):
     data, inlier = planted_pair()
 
     def kept(min_matches):
-        model = matchers.get(name)({"weights": "random", **PAPER_PROTOCOL, "min_matches": min_matches}).eval()
+        model = matchers.get(name)(untrained(name, PAPER, min_matches=min_matches)).eval()
         model.decide = lambda out: (torch.arange(out["residuals"].shape[-1]).expand_as(out["residuals"]) < 12,
                                     torch.full_like(out["residuals"], 0.5))
         return int((model(data)["matches0"][0] >= 0).sum())
@@ -183,7 +198,7 @@ def test_min_matches_applies_to_a_set_too_small_for_the_network():
     """LeCoT takes 32 candidates or more; 21 are returned unpruned (``small_input: nn``) unless ``min_matches``
     asks for more."""
     data, _ = planted_pair(n_in=20, n_out=1)
-    conf = {"weights": "random", **PAPER_PROTOCOL, "small_input": "nn"}
+    conf = untrained("lecot", PAPER, small_input="nn")
     for min_matches, expected in ((21, 21), (22, 0)):
         model = matchers.get("lecot")({**conf, "min_matches": min_matches}).eval()
         assert int((model(data)["matches0"][0] >= 0).sum()) == expected
@@ -192,7 +207,7 @@ def test_min_matches_applies_to_a_set_too_small_for_the_network():
 @pytest.mark.parametrize("value", [-1, 1.5, True, "15"])
 def test_min_matches_must_be_a_whole_number(value):
     with pytest.raises(ConfigError, match="min_matches"):
-        matchers.get("lecot")({"weights": "random", "min_matches": value})
+        matchers.get("lecot")(untrained("lecot", min_matches=value))
 
 
 HLOC_STANDIN = '''
@@ -241,7 +256,7 @@ def test_register_with_hloc_loads_our_matchers_through_dynamic_load(tmp_path):
         from hloc.utils.base_model import dynamic_load
         assert matchers.register_with_hloc()
         Model = dynamic_load(hloc.matchers, "lecot")
-        model = Model({"name": "lecot", "weights": "random"}).eval()
+        model = Model({"name": "lecot", "weights": "random", "prosac_order": "decision"}).eval()
         g = torch.Generator().manual_seed(0)
         d = torch.nn.functional.normalize(torch.randn(1, 128, 64, generator=g), dim=1)
         out = model({"keypoints0": torch.rand(1, 64, 2) * 300, "keypoints1": torch.rand(1, 64, 2) * 300,
@@ -262,16 +277,16 @@ def test_lecot_decisions_residual_logit_and_their_union():
     data = pair_data(200, 200, seed=1)
     kept = {}
     for decision in ("residual", "logit", "residual_or_logit"):
-        model = matchers.get("lecot")({"weights": "random", **PAPER_PROTOCOL, "decision": decision}).eval()
+        model = matchers.get("lecot")(untrained("lecot", PAPER, decision=decision)).eval()
         torch.manual_seed(0)
-        model.net.load_state_dict(matchers.get("lecot")({"weights": "random"}).net.state_dict())
+        model.net.load_state_dict(matchers.get("lecot")(untrained("lecot")).net.state_dict())
         out = model(data)
         kept[decision] = out["matches0"][0] > -1
         scores = out["matching_scores0"][0]
         assert ((scores[kept[decision]] >= 0.5) & (scores[kept[decision]] <= 1)).all()
     assert (kept["residual_or_logit"] == (kept["residual"] | kept["logit"])).all()
     with pytest.raises(ConfigError, match="decision"):
-        matchers.get("lecot")({"weights": "random", "decision": "vote"})
+        matchers.get("lecot")(untrained("lecot", decision="vote"))
 
 
 @pytest.mark.parametrize("name,key", [("lecot", "logit_threshold"), ("oanet", "inlier_threshold"),
@@ -282,7 +297,7 @@ def test_the_logit_cut_decides_and_centres_the_confidence(name, key):
     logits = torch.tensor([[-3.0, -0.2, 0.4, 0.9, 1.1, 2.5]])
     out = {"logits": [logits, logits], "residuals": torch.full_like(logits, 1.0)}
     for cut in (0.0, 1.0):
-        conf = {"weights": "random", key: cut, **({"decision": "logit"} if name == "lecot" else {})}
+        conf = untrained(name, **{key: cut}, **({"decision": "logit"} if name == "lecot" else {}))
         keep, confidence = matchers.get(name)(conf).decide(out)
         assert keep.tolist() == (logits > cut).tolist()
         torch.testing.assert_close(confidence, torch.sigmoid(logits - cut))
@@ -297,13 +312,13 @@ def test_lecot_prosac_order_is_its_decision_or_the_mean_of_its_two_rules_scores(
     residual_score, logit_score = 1e-4 / (1e-4 + residuals), torch.sigmoid(logits)
     decided = {}
     for order in ("decision", "mean"):
-        model = matchers.get("lecot")({"weights": "random", "prosac_order": order})
+        model = matchers.get("lecot")(untrained("lecot", prosac_order=order))
         decided[order] = model.decide(out)
         expected = decided[order][1] if order == "decision" else (residual_score + logit_score) / 2
         torch.testing.assert_close(model.order(out, decided[order][1]), expected)
     assert all((a == b).all() for a, b in zip(decided["decision"], decided["mean"]))
     with pytest.raises(ConfigError, match="prosac_order"):
-        matchers.get("lecot")({"weights": "random", "prosac_order": "ratio"})
+        matchers.get("lecot")(untrained("lecot", prosac_order="ratio"))
 
 
 @pytest.mark.parametrize("order", ["decision", "mean"])
@@ -317,7 +332,7 @@ def test_the_prosac_post_step_samples_in_the_matchers_order(order, monkeypatch):
 
     monkeypatch.setattr(pruner_module, "ransac_filter", filter_)
     torch.manual_seed(0)
-    model = matchers.get("lecot")({"weights": "random", **PAPER_PROTOCOL, "ransac": "prosac", "decision": "logit",
+    model = matchers.get("lecot")({**untrained("lecot", PAPER), "ransac": "prosac", "decision": "logit",
                                    "logit_threshold": -10.0, "prosac_order": order}).eval()
     pruned = model.prune(torch.rand(1, 1, 64, 4) * 2 - 1)
     assert seen["method"] == "prosac" and pruned.inliers.all()
@@ -336,7 +351,7 @@ def test_matches_of_other_weights_are_never_reused(tmp_path):
     from loc_pipeline.match import matcher_identity, matcher_tag
     from matchers.pruner import bundled_weights
     ckpt = tmp_path / "cne.pth"
-    shutil.copy(bundled_weights("cne", "ratio-mutual"), ckpt)
+    shutil.copy(bundled_weights("cne", "wide"), ckpt)
     conf = {"name": "cne", "weights": str(ckpt)}
     before, ident = matcher_tag(conf), matcher_identity(conf)
     assert len(ident["weights_sha256"]) == 16
@@ -372,8 +387,62 @@ def test_a_worker_with_other_weights_refuses_to_match(tmp_path):
 
 
 def test_bundled_weights_follow_the_candidates():
-    from matchers.pruner import PAPER_PROTOCOL, bundled_weights
-    pre = matchers.get("cne")({"weights": "bundled"})
-    paper = matchers.get("cne")({"weights": "bundled", **PAPER_PROTOCOL})
-    assert pre.weights_path == str(bundled_weights("cne", "ratio-mutual"))
-    assert paper.weights_path == str(bundled_weights("cne", "nn")) != pre.weights_path
+    """``weights: bundled`` is the file of the conf's kind of candidates: <network>.pth for the wide ones (the
+    default), <network>_ratio.pth for NN-ratio's matches, <network>_1nn.pth (LeCoT: its _ratio file) for every 1-NN
+    match; each file records the kinds it is for."""
+    from matchers.pruner import WEIGHTS_DIR, recorded_kinds
+    expected = {"lecot": ("lecot.pth", "lecot_ratio.pth", "lecot_ratio.pth"),
+                "oanet": ("oanet.pth", "oanet_ratio.pth", "oanet_1nn.pth"),
+                "cne": ("cne.pth", "cne_ratio.pth", "cne_1nn.pth")}
+    for name, files in expected.items():
+        for suffix, file in zip(("", "-ratio", "-paper"), files):
+            model = matchers.get(name)({k: v for k, v in PRESETS[name + suffix].items() if k != "name"})
+            assert model.weights_path == str(WEIGHTS_DIR / file), (name + suffix, model.weights_path)
+            kind = {"": "wide", "-ratio": "ratio-mutual", "-paper": "nn"}[suffix]
+            assert kind in recorded_kinds(WEIGHTS_DIR / file), (file, kind)
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+def test_candidates_without_bundled_weights_are_refused_naming_the_presets(name):
+    from matchers.pruner import CandidatesMismatchError
+    with pytest.raises(CandidatesMismatchError, match=rf"no bundled weights.*ratio_threshold 0.9.*{name}-ratio"):
+        matchers.get(name)({"ratio_threshold": 0.9})
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+def test_weights_trained_on_other_candidates_are_refused_naming_the_preset_that_fits(name, tmp_path):
+    """The file of the -ratio preset under the default (wide) candidates is refused, never run: the message names
+    the preset that fits the file."""
+    import shutil
+
+    from matchers.pruner import CandidatesMismatchError, bundled_weights
+    ckpt = tmp_path / "model.pth"
+    shutil.copy(bundled_weights(name, "ratio-mutual"), ckpt)
+    with pytest.raises(CandidatesMismatchError, match=rf"ratio-mutual candidates.*--matcher {name}-ratio"):
+        matchers.get(name)({"weights": str(ckpt)})
+    model = matchers.get(name)({k: v for k, v in PRESETS[f"{name}-ratio"].items() if k != "name"}
+                               | {"weights": str(ckpt)})
+    assert model.weights_path == str(ckpt)
+
+
+def test_side_cues_the_weights_do_not_have_are_refused_naming_the_preset():
+    from matchers.pruner import SideMismatchError
+    recorded = r"records side \['ratio', 'mutual', 'scale', 'orientation'\]"
+    with pytest.raises(SideMismatchError, match=recorded + ".*--matcher oanet"):
+        matchers.get("oanet")({"side": ["ratio"]})
+
+
+@pytest.mark.parametrize("name", PRUNERS)
+def test_the_default_conf_is_the_preset_of_the_same_name(name):
+    """A name means one thing: the registry's default_conf, the preset, a config file's ``name: NAME`` and the
+    matcher built without a conf all run the same keys and weights."""
+    from loc_pipeline import config
+    assert config.load(matcher=name)["matcher"] == {"name": name, **matchers.get(name).default_conf}
+    assert config.validate({"matcher": {"name": name}})["matcher"] == config.load(matcher=name)["matcher"]
+    assert matchers.get(name)({}).conf == matchers.get(name).default_conf
+    assert PRESETS[name] == {"name": name}
+
+
+def test_random_weights_with_a_fitted_order_are_refused():
+    with pytest.raises(ConfigError, match="prosac_order 'fitted'.*random"):
+        matchers.get("lecot")({"weights": "random"})

@@ -7,7 +7,8 @@ import torch
 
 import matchers
 from matchers.candidates import nearest_neighbors
-from matchers.pruner import PAPER_PROTOCOL, WIDE_PROTOCOL, normalized_coordinates
+from matchers.presets import PAPER_RULES, PRESETS
+from matchers.pruner import normalized_coordinates
 
 IMAGES = ("0000.jpg", "0001.jpg", "0003.jpg")
 
@@ -74,9 +75,13 @@ def same(model, data):
     return ours
 
 
-@pytest.mark.parametrize("name,conf,calibrated", [("lecot", {}, True), ("lecot", WIDE_PROTOCOL, True),
-                                                  ("oanet", PAPER_PROTOCOL, True),
-                                                  ("oanet", {"weights": "random", "side": ["ratio", "mutual"]}, False)])
+LECOT_RATIO = {k: v for k, v in PRESETS["lecot-ratio"].items() if k != "name"}
+
+
+@pytest.mark.parametrize("name,conf,calibrated", [("lecot", {}, True), ("lecot", LECOT_RATIO, True),
+                                                  ("oanet", PAPER_RULES, True),
+                                                  ("oanet", {"weights": "random", "side": ["ratio", "mutual"],
+                                                             "ransac": None}, False)])
 def test_forward_gives_the_loop_s_matches_on_real_features(fountain, single_thread, name, conf, calibrated):
     torch.manual_seed(0)
     model = matchers.get(name)(dict(conf)).eval()

@@ -10,7 +10,8 @@ import torch
 import matchers
 from matchers.base import ConfigError
 from matchers.nets import CNeNet, LeCoTNet, OANetNet
-from matchers.pruner import SideMismatchError, WIDE_PROTOCOL
+from matchers.presets import NN_RATIO_CANDIDATES
+from matchers.pruner import SideMismatchError
 from matchers.side import candidate_quantities, num_channels, side_channels
 from matchers.training.train import load_init
 
@@ -71,13 +72,15 @@ def test_a_checkpoint_records_its_cues_and_the_matcher_reads_them(tmp_path):
     net = LeCoTNet(side_channels=num_channels(ALL))
     path = tmp_path / "checkpoint.pth"
     torch.save({"state_dict": net.state_dict(), "side": ALL, "iteration": 3}, path)
-    m = matchers.get("lecot")({"weights": str(path)})
+    m = matchers.get("lecot")({"weights": str(path), "prosac_order": "decision"})
     assert m.side == tuple(ALL) and m.net.side_channels == 5
     assert {"scales0", "oris1"} <= set(m.required_inputs)
     with pytest.raises(SideMismatchError, match="5 side-information channels.*need 2"):
-        matchers.get("lecot")({"weights": str(path), "side": ["ratio", "mutual"]})
+        matchers.get("lecot")({"weights": str(path), "side": ["ratio", "mutual"], "prosac_order": "decision"})
     bundled = matchers.get("lecot")({})
-    assert bundled.side == () and bundled.net.side_channels == 0
+    assert bundled.side == tuple(ALL) and bundled.net.side_channels == 5
+    ratio = matchers.get("lecot")({**NN_RATIO_CANDIDATES, "prosac_order": "decision"})
+    assert ratio.side == () and ratio.net.side_channels == 0
 
 
 def test_an_exported_checkpoint_keeps_its_cues_for_the_matcher(tmp_path):
@@ -166,20 +169,17 @@ def planted_pair(seed=0):
     return data, n_good, n_amb
 
 
-@pytest.mark.parametrize("name, weights", [("lecot", "bundled"), ("lecot", "lecot.pth"), ("oanet", "bundled"),
-                                           ("cne", "bundled")])
-def test_a_wide_candidate_pruner_keeps_planted_inliers_beyond_ratio_08(name, weights):
-    """The bundled wide-candidate files (side information: ratio, mutual, scale and orientation changes) and
-    LeCoT's file without side information."""
-    from matchers.pruner import WEIGHTS_DIR
+@pytest.mark.parametrize("name", ["lecot", "oanet", "cne"])
+def test_a_wide_candidate_pruner_keeps_planted_inliers_beyond_ratio_08(name):
+    """The bundled wide-candidate files (side information: ratio, mutual, scale and orientation changes), the
+    network's decision alone (no post-step)."""
     data, n_good, n_amb = planted_pair()
     ambiguous = np.arange(n_good, n_good + n_amb)
     nn_ratio = matchers.get("nearest_neighbor")({"ratio_threshold": 0.8, "do_mutual_check": True})(data)
     kept_nn = nn_ratio["matches0"][0].numpy()
     assert (kept_nn[:n_good] == np.arange(n_good)).mean() > 0.9, "NN-ratio keeps the distinctive inliers"
     assert (kept_nn[ambiguous] == ambiguous).sum() == 0, "and none of the look-alike ones"
-    conf = {**WIDE_PROTOCOL, "weights": weights if weights == "bundled" else str(WEIGHTS_DIR / weights)}
-    wide = matchers.get(name)(conf)(data)["matches0"][0].numpy()
+    wide = matchers.get(name)({"ransac": None})(data)["matches0"][0].numpy()
     kept_amb = (wide[ambiguous] == ambiguous).sum()
     assert kept_amb >= n_amb // 2, f"the wide-candidate pruner kept only {kept_amb} of {n_amb} look-alike inliers"
     true = np.r_[np.arange(n_good + n_amb), np.full(150, -2)]

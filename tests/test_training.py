@@ -30,7 +30,10 @@ def tiny_dump(tmp_path_factory) -> Path:
 
 
 def _train(model, dump, out, iters, extra=()):
-    args = parse_args(["--model", model, "--train", str(dump), "--iters", str(iters), "--batch", "4",
+    """A short run of ``train``: a network's name trains its ``-paper`` preset (every 1-NN match of the geometric
+    dump, no side cues), a preset's name that preset."""
+    preset = model if "-" in model else f"{model}-paper"
+    args = parse_args(["--model", preset, "--train", str(dump), "--iters", str(iters), "--batch", "4",
                        "--num-corr", "64", "--out", str(out), "--threads", "1", "--seed", "1", "--log-every", "1",
                        "--val-every", "1000", "--save-every", "1000", "--geo-warmup", "5", "--no-progress", *extra])
     return train(args)
@@ -97,7 +100,7 @@ def test_resume_refuses_other_model_candidates_or_min_corr(tiny_dump, tmp_path):
 
 
 def test_resume_reads_a_missing_or_default_argument_as_its_default():
-    a = parse_args(["--model", "lecot", "--train", "x.h5", "--iters", "1", "--resume", "ck.pth"])
+    a = parse_args(["--model", "lecot-paper", "--train", "x.h5", "--iters", "1", "--resume", "ck.pth"])
     check_resume_args(a, {}, 64, 64)
     check_resume_args(a, {"model": "lecot", "candidates": "nn", "min_corr": None}, 64, 64)
     with pytest.raises(SystemExit, match="--min-corr 64, this command gives --min-corr 40"):
@@ -162,6 +165,7 @@ def test_pose_errors_and_failures():
 
 
 def test_bundled_model_beats_nn_ransac(tmp_path):
+    """The papers' protocol (every 1-NN match, the -paper presets' files) on real pairs of castle-P19."""
     castle = SHARED / "data" / "strecha" / "castle-P19"
     if not castle.is_dir():
         pytest.skip(f"real data not found at {castle} (the shared data folder is absent on this machine)")
@@ -169,7 +173,7 @@ def test_bundled_model_beats_nn_ransac(tmp_path):
     if not bundled:
         pytest.skip(f"no bundled weights in {WEIGHTS}")
     import cv2
-    from matchers.training.evaluate import evaluate_baseline, evaluate_model, load_model
+    from matchers.training.evaluate import evaluate_baseline, evaluate_model, pruner
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -183,7 +187,7 @@ def test_bundled_model_beats_nn_ransac(tmp_path):
     scores = {}
     for m in bundled:
         cv2.setRNGSeed(0)
-        scores[m] = metrics.summarize(evaluate_model(load_model(m), m, pairs))["mAP20_ransac"]
+        scores[m] = metrics.summarize(evaluate_model(pruner(f"{m}-paper"), m, pairs, candidates="nn"))["mAP20_ransac"]
     torch.set_num_threads(threads)
     assert max(scores.values()) > base, (scores, base)
 
@@ -208,7 +212,7 @@ def test_val_draws_select_on_the_mean_over_ransac_draws(tiny_dump, tmp_path):
     m = validate(net, "cne", tdata.read_pairs(tiny_dump), None, ransac=True, draws=3)
     assert len(vals) == 1 and summary["best_acc"] == pytest.approx(vals[0]) and vals[0] == pytest.approx(m["mAP5_ransac"])
     with pytest.raises(SystemExit):
-        parse_args(["--model", "cne", "--train", str(tiny_dump), "--iters", "1", "--val-draws", "3"])
+        parse_args(["--model", "cne-paper", "--train", str(tiny_dump), "--iters", "1", "--val-draws", "3"])
     prosac = tmp_path / "prosac"
     _train("cne", tiny_dump, prosac, 2, [*args[:5], "mAP5_prosac", *args[6:]])
     with open(prosac / "log.csv") as f:
@@ -288,10 +292,11 @@ def test_evaluate_lecot_decisions_as_rows(tiny_dump, capsys):
     from matchers.training import evaluate as tev
     if not (WEIGHTS / "lecot.pth").exists():
         pytest.skip(f"no bundled LeCoT weights in {WEIGHTS}")
-    assert tev.main(["--model", "lecot", "lecot:logit", "lecot:residual_or_logit", "--data", str(tiny_dump),
-                     "--max-pairs", "3", "--no-baselines", "--threads", "1"]) == 0
+    models = ["lecot-paper", "lecot-paper:logit", "lecot-paper:residual_or_logit"]
+    assert tev.main(["--model", *models, "--data", str(tiny_dump), "--max-pairs", "3", "--no-baselines",
+                     "--threads", "1"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| lecot")]
-    assert [r.split("|")[1].strip() for r in rows] == ["lecot", "lecot:logit", "lecot:residual_or_logit"]
+    assert [r.split("|")[1].strip() for r in rows] == models
     recall = [float(r.split("|")[3]) for r in rows]
     assert recall[2] >= max(recall[0], recall[1]) - 1e-9  # the union keeps at least what either keeps
 
@@ -299,18 +304,21 @@ def test_evaluate_lecot_decisions_as_rows(tiny_dump, capsys):
 def test_evaluate_model_spec_sets_the_logit_cut(tiny_dump, capsys):
     from matchers.training import evaluate as tev
     assert tev.parse_model_spec("lecot:logit@1.5") == ("lecot", "logit", 1.5)
-    assert tev.parse_model_spec("oanet@-0.5") == ("oanet", "residual", -0.5)
-    assert tev.parse_model_spec("cne") == ("cne", "residual", None)
+    assert tev.parse_model_spec("oanet-paper@-0.5") == ("oanet-paper", None, -0.5)
+    assert tev.parse_model_spec("cne") == ("cne", None, None)
     assert tev.pruner("lecot", None, "wide", "logit", 1.0).conf["logit_threshold"] == 1.0
     assert tev.pruner("oanet", None, "wide", cut=2.0).conf["inlier_threshold"] == 2.0
     with pytest.raises(SystemExit):
         tev.main(["--model", "lecot@high", "--data", str(tiny_dump)])
     assert "lecot@high" in capsys.readouterr().err
-    assert tev.main(["--model", "lecot:logit@-50", "lecot:logit@50", "--data", str(tiny_dump), "--max-pairs", "3",
-                     "--no-baselines", "--threads", "1"]) == 0
+    assert tev.main(["--model", "lecot-paper:logit@-50", "lecot-paper:logit@50", "--data", str(tiny_dump),
+                     "--max-pairs", "3", "--no-baselines", "--threads", "1"]) == 0
     rows = {r.split("|")[1].strip(): r.split("|") for r in capsys.readouterr().out.splitlines()
             if r.startswith("| lecot")}
-    assert float(rows["lecot:logit@-50"][3]) > 0 and float(rows["lecot:logit@50"][3]) == 0  # recall: all, none
+    assert float(rows["lecot-paper:logit@-50"][3]) > 0 and float(rows["lecot-paper:logit@50"][3]) == 0  # all, none
+    with pytest.raises(SystemExit):
+        tev.main(["--model", "lecot-wide", "--data", str(tiny_dump)])
+    assert "not a pruner preset" in capsys.readouterr().err
 
 
 def test_ratio_mutual_candidates_restrict_training_pairs(tiny_dump, tmp_path):
@@ -448,11 +456,11 @@ def test_evaluate_sets_a_conf_value_and_names_it(tiny_dump, capsys):
     args = ["--data", str(tiny_dump), "--max-pairs", "3", "--threads", "1"]
     rows = {}
     for order in ("decision", "mean"):
-        assert tev.main(["--model", "lecot:residual_or_logit", "oanet", "--no-baselines", "--estimator", "prosac",
-                         "--set", f"prosac_order={order}", *args]) == 0
+        assert tev.main(["--model", "lecot-paper:residual_or_logit", "oanet-paper", "--no-baselines", "--estimator",
+                         "prosac", "--set", f"prosac_order={order}", *args]) == 0
         out = capsys.readouterr().out
         names = [r.split("|")[1].strip() for r in out.splitlines() if r.startswith(("| lecot", "| oanet"))]
-        assert names == [f"lecot:residual_or_logit [prosac_order={order}]", "oanet"]
+        assert names == [f"lecot-paper:residual_or_logit [prosac_order={order}]", "oanet-paper"]
         rows[order] = next(r.split("|") for r in out.splitlines() if r.startswith("| lecot"))
     assert rows["decision"][2:4] == rows["mean"][2:4]  # the order changes the pose, not what is kept
     assert tev.pruner("lecot", None, "nn", "residual_or_logit", sets={"prosac_order": "mean"}).conf[

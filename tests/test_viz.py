@@ -265,13 +265,12 @@ def _synthetic_pair(n: int, n_true: int, seed: int = 0) -> "viz.PairData":
     return viz.PairData(("a.jpg", "b.jpg"), (image(0), image(1)), tuple(feats), (K, K), (None, None))
 
 
-WIDE_PRESET = {k: v for k, v in config.matcher_conf("lecot").items() if k != "name"}
+RATIO = {k: v for k, v in config.matcher_conf("lecot-ratio").items() if k != "name"}
+PAPER = {k: v for k, v in config.matcher_conf("lecot-paper").items() if k != "name"}
+WIDE_PRESET = {}
 
 
-PAPER = {"ratio_threshold": None, "do_mutual_check": False, "small_input": "none", "decision": "residual"}
-
-
-@pytest.mark.parametrize("conf", [{}, PAPER, WIDE_PRESET], ids=["registry", "paper", "preset"])
+@pytest.mark.parametrize("conf", [RATIO, PAPER, WIDE_PRESET], ids=["ratio", "paper", "preset"])
 @pytest.mark.parametrize("n_true", [200, 20], ids=["pruned", "small-input"])
 def test_lecot_stages_final_mask_is_the_matchers_decision(conf, n_true):
     pair = _synthetic_pair(300, n_true)
@@ -280,7 +279,7 @@ def test_lecot_stages_final_mask_is_the_matchers_decision(conf, n_true):
     np.testing.assert_array_equal(stages["masks"][-1], run["kept"])
     small = stages["masks"][0].sum() < run["model"].net.min_points
     assert len(stages["masks"]) == (2 if small else 4)  # given, [N/2, N/4,] kept
-    assert small == (n_true == 20 and not conf), "only the NN-ratio candidates of the small-input pair are too few"
+    assert small == (n_true == 20 and conf is RATIO), "only the NN-ratio candidates of the small-input pair are too few"
     if conf is PAPER:
         assert stages["masks"][0].sum() == 300
     if conf is WIDE_PRESET and not small:

@@ -54,7 +54,7 @@ def agreement(net, pairs: list[dict], amp: tuple[bool, bool] = (False, True)) ->
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, required=True, help="OANet-format dump (loc_pipeline.dump)")
-    p.add_argument("--weights", type=Path, default=None, help="LeCoT weights (default: bundled)")
+    p.add_argument("--weights", type=Path, default=None, help="LeCoT weights (default: the lecot-paper preset's bundled file)")
     p.add_argument("--n", type=int, default=2000, help="candidates of the timed pair")
     p.add_argument("--every", type=int, default=10, help="use every k-th pair for the agreement")
     p.add_argument("--repeats", type=int, default=5)
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         print("this CPU has no bf16 units (AVX512-BF16 or AMX): bf16 autocast would be emulated; keep fp32")
         return 0
     torch.set_num_threads(a.threads)
-    net = load_model("lecot", a.weights).eval()
+    net = load_model("lecot-paper", a.weights).eval()
     pairs = read_pairs(a.data)[:: a.every]
     xs = torch.from_numpy(np.ascontiguousarray(pairs[0]["xs"].reshape(-1, 4)[: a.n], np.float32))[None, None]
     t32, t16 = (time_per_pair(net, xs, amp, a.repeats) for amp in (False, True))

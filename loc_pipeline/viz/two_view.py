@@ -109,16 +109,20 @@ def given_mask(model, pair: PairData) -> np.ndarray:
 
 def matcher_conf(name: str, conf: Mapping | None = None) -> dict:
     """A matcher conf using the bundled weights of a pruner when present, else ``weights: random`` + a warning."""
-    from matchers.pruner import PRUNER_CONF, bundled_weights, candidate_kind
+    import matchers
+    from matchers.pruner import BUNDLED, bundled_weights, candidate_kind
     conf = dict(conf or {})
-    if name in ("lecot", "oanet", "cne") and "weights" not in conf:
-        path = bundled_weights(name, candidate_kind({**PRUNER_CONF, **conf}))
-        if path.exists():
+    if name in BUNDLED and "weights" not in conf:
+        kind = candidate_kind({**matchers.get(name).default_conf, **conf})
+        path = bundled_weights(name, kind) if kind is not None else None
+        if path is None or path.exists():
             conf["weights"] = "bundled"
         else:
             warnings.warn(f"{name}: no bundled weights at {path}; running UNTRAINED "
                           "(weights: random) — what it keeps below is meaningless", stacklevel=2)
             conf["weights"] = "random"
+            if name == "lecot" and conf.get("prosac_order", "fitted") == "fitted":
+                conf["prosac_order"] = "decision"
     return conf
 
 
@@ -161,8 +165,9 @@ def lecot_stages(model, pair: PairData) -> dict:
         m[given[local]] = True
         return m
     kind = candidate_kind(model.conf)
-    label = (f"wide candidates (ratio ≤ {model.conf['ratio_threshold']:g})" if kind == "wide" else
-             {"nn": "1-NN candidates", "ratio-mutual": "NN-ratio candidates"}[kind]) + f": N = {n}"
+    names = {"nn": "1-NN candidates", "ratio-mutual": "NN-ratio candidates"}
+    label = (f"wide candidates (ratio ≤ {model.conf['ratio_threshold']:g})" if kind == "wide"
+             else names.get(kind, "candidates")) + f": N = {n}"
     if n < model.net.min_points:
         final = over_all(np.arange(n)) if model.conf["small_input"] == "nn" else np.zeros(n_all, bool)
         return {"candidates": cand, "masks": [over_all(np.arange(n)), final], "residuals": np.zeros(n),
@@ -198,31 +203,41 @@ def pair_precision_recall_table(rows: Sequence[tuple[str, np.ndarray, np.ndarray
                            f"({num_gt} of the 1-NN candidates); recall is relative to the 1-NN candidates")
 
 
-def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot", "oanet", "cne"),
+def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot-paper", "oanet-paper", "cne-paper"),
                      weights: Mapping[str, Path] | None = None, max_pairs: int | None = None,
                      baselines: bool = True, seed: int = 0,
                      checkpoints: Mapping[str, tuple[str, Path]] | None = None) -> tuple[list[tuple[str, dict]], int]:
     """``matchers.training.evaluate`` as data: ``([(method, summary)], number of pairs)``; missing weights skipped.
 
-    ``checkpoints`` adds rows ``{label: (model name, checkpoint path)}``, e.g. a training run's model_best.pth.
+    ``models`` are pruner presets (by default the papers' protocol, every 1-NN match, which any dump holds), with
+    their bundled weights unless ``weights`` names a file; ``checkpoints`` adds rows ``{label: (preset, checkpoint
+    path)}``, e.g. a training run's model_best.pth.
     """
     import cv2
+    from matchers.presets import PRESETS
     from matchers.protocol import RATIO_THRESHOLD
-    from matchers.pruner import bundled_weights
     from matchers.training import evaluate as tev, metrics
     from matchers.training.data import read_pairs
     pairs = read_pairs(data)[:max_pairs] if max_pairs else read_pairs(data)
     results = []
-    for name in models:
-        path = (weights or {}).get(name) or bundled_weights(name, "nn")
-        if not Path(path).exists():
-            warnings.warn(f"{name}: no weights at {path}; left out of the table", stacklevel=2)
+
+    def row(label: str, preset: str, path: Path | None) -> None:
+        cv2.setRNGSeed(seed)
+        rows = tev.evaluate_model(tev.pruner(preset, path), PRESETS[preset]["name"], pairs,
+                                  candidates=tev.preset_kind(preset))
+        results.append((label, metrics.summarize(rows)))
+
+    for preset in models:
+        path = (weights or {}).get(preset)
+        if path is not None and not Path(path).exists():
+            warnings.warn(f"{preset}: no weights at {path}; left out of the table", stacklevel=2)
             continue
-        cv2.setRNGSeed(seed)
-        results.append((name, metrics.summarize(tev.evaluate_model(tev.pruner(name, path), name, pairs))))
-    for label, (name, path) in (checkpoints or {}).items():
-        cv2.setRNGSeed(seed)
-        results.append((label, metrics.summarize(tev.evaluate_model(tev.pruner(name, path), name, pairs))))
+        try:
+            row(preset, preset, path)
+        except FileNotFoundError as err:
+            warnings.warn(f"{preset}: {err}; left out of the table", stacklevel=2)
+    for label, (preset, path) in (checkpoints or {}).items():
+        row(label, preset, path)
     if baselines:
         cv2.setRNGSeed(seed)
         results.append(("NN + RANSAC", metrics.summarize(tev.evaluate_baseline(pairs))))

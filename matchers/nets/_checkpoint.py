@@ -77,8 +77,8 @@ def read_checkpoint(
 
 
 def read_meta(path: str | os.PathLike) -> dict:
-    """The ``meta`` dict a weights file records (an exported file's, or a training checkpoint's ``side``); empty
-    for a file that records none."""
+    """The ``meta`` dict a weights file records (an exported file's, or a training checkpoint's ``side`` and
+    ``candidates``); empty for a file that records none."""
     try:
         with torch.serialization.safe_globals(_safe_numpy_globals()):
             obj = torch.load(str(path), map_location="cpu", weights_only=True)
@@ -87,8 +87,9 @@ def read_meta(path: str | os.PathLike) -> dict:
     if not isinstance(obj, Mapping):
         return {}
     meta = dict(obj.get("meta") or {})
-    if "side" in obj and "side" not in meta:
-        meta["side"] = obj["side"]
+    for key in ("side", "candidates"):
+        if key in obj and key not in meta:
+            meta[key] = obj[key]
     return meta
 
 

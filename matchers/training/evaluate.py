@@ -2,25 +2,26 @@
 
 ``python -m matchers.training.evaluate --model lecot oanet cne --data castle.h5`` prints one markdown row per
 method: precision/recall/F-score against ``ys < 1e-4`` and mAP5°/mAP20° with and without RANSAC, plus the
-baselines NN + RANSAC, NN-ratio(0.8) + RANSAC and NN-ratio(0.8, mutual) + RANSAC in the same run. Each network
-decides as its registered matcher does (:meth:`matchers.pruner.PrunerMatcher.prune`, without the RANSAC
-post-step); without RANSAC the pose is recovered from its ê on the correspondences it scores highest. Plain
-``lecot`` is the paper's rule; ``lecot:logit`` and ``lecot:residual_or_logit`` evaluate the matcher's other inlier
-decisions (``matchers.lecot``); ``@CUT`` after a name (``lecot:logit@1``, ``oanet@2``) sets the cut on the
-network's logit (LeCoT's ``logit_threshold``, OANet's and CNe's ``inlier_threshold``). ``--candidates ratio-mutual``
-feeds the networks only the correspondences hloc's NN-ratio (0.8, mutual) keeps, as the localization configs'
-pre-filter does (``data.candidate_mask``: it needs a dump with ``ratios1``); recall is still counted against every
-ground-truth inlier of the 1-NN set, and a pair with fewer candidates than the network accepts keeps them all (the
-matcher's ``small_input: nn``).
-``--candidates union`` runs the networks on every 1-NN match and also keeps the NN-ratio (0.8, mutual) matches
-whatever they decide (measured, not a matcher option: ``docs/results.md``). ``--estimator prosac|magsac``
-fits the poses with OpenCV USAC instead of RANSAC (:mod:`matchers.estimators`); ``--oracle`` adds the estimator on
-the GT-consistent 1-NN matches and each method's share of the headroom above NN-ratio (0.8, mutual) that it
-closes; ``--candidate-recall`` prints how many of the GT-consistent 1-NN matches each kind of candidates holds.
-``--draws K`` scores each pair K times with RANSAC or PROSAC (generator states of their own) and adds mAP as mean ±
-sd over the draws: one estimate per pair is one draw, and a pair near the edge of success flips with any change of its
-input. ``--set prosac_order=mean`` (``SETTABLE``) gives the networks that have the key that conf value, named in
-their rows.
+baselines NN + RANSAC, NN-ratio(0.8) + RANSAC and NN-ratio(0.8, mutual) + RANSAC in the same run.
+
+Each ``--model`` is a pruner preset (:data:`matchers.presets.PRESETS`): ``lecot`` is the ``lecot`` preset (the wide
+candidates, its bundled weights and decision), ``lecot-ratio`` the network on NN-ratio's matches, ``lecot-paper`` the
+paper's protocol (every 1-NN match, the residual rule). The network decides as that matcher does
+(:meth:`matchers.pruner.PrunerMatcher.prune`); the evaluator fits the pose itself instead of the preset's post-step
+(``--estimator``), and without RANSAC recovers it from ê on the correspondences the network scores highest.
+``NAME:DECISION`` changes LeCoT's inlier decision (``lecot:logit``, ``lecot:residual``), ``@CUT`` the cut on the
+network's logit (``lecot:logit@1``, ``oanet@2``: LeCoT's ``logit_threshold``, OANet's and CNe's
+``inlier_threshold``). On the NN-ratio or wide candidates, recall is counted against every ground-truth inlier of the
+1-NN set, and a pair with fewer candidates than the network accepts keeps them all (``small_input: nn``).
+``--candidates KIND`` gives every model the candidates of KIND instead of its preset's (with the bundled weights for
+KIND unless ``--weights``; the rows say so); ``union`` runs the networks on every 1-NN match and also keeps the
+NN-ratio (0.8, mutual) matches whatever they decide. ``--estimator prosac|magsac`` fits the poses with OpenCV USAC
+instead of RANSAC (:mod:`matchers.estimators`); ``--oracle`` adds the estimator on the GT-consistent 1-NN matches
+and each method's share of the headroom above NN-ratio (0.8, mutual) that it closes; ``--candidate-recall`` prints
+how many of the GT-consistent 1-NN matches each kind of candidates holds. ``--draws K`` scores each pair K times with
+RANSAC or PROSAC (generator states of their own) and adds mAP as mean ± sd over the draws: one estimate per pair is
+one draw, and a pair near the edge of success flips with any change of its input. ``--set prosac_order=mean``
+(``SETTABLE``) gives the networks that have the key that conf value, named in their rows.
 """
 from __future__ import annotations
 
@@ -38,33 +39,46 @@ import matchers
 from matchers.candidates import stored_candidate_mask
 from matchers.estimators import DRAW_METHODS
 from matchers.protocol import GT_INLIER_THRESHOLD, RATIO_THRESHOLD
-from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, PAPER_PROTOCOL, WIDE_PROTOCOL, PrunerMatcher, Pruned
+from matchers.presets import CANDIDATE_KINDS, PRESETS
+from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, PrunerMatcher, Pruned, candidate_kind, recorded_kinds
 
 from . import metrics
 from .data import CANDIDATES, candidate_mask, check_candidates, pair_quantities, read_pairs
 
 MODELS = ("lecot", "oanet", "cne")
-CANDIDATE_CONF = {"ratio-mutual": {}, "nn": PAPER_PROTOCOL, "union": PAPER_PROTOCOL, "wide": WIDE_PROTOCOL}
-"""The matcher's candidate settings for each ``--candidates``: they select the bundled weights trained on such
-candidates (the candidates themselves are the dump's, chosen by :func:`candidate_mask`)."""
+"""The networks, and the default ``--model`` presets (their recommended configurations)."""
+PRUNER_PRESETS = tuple(name for name, section in PRESETS.items() if section["name"] in MODELS)
+"""The presets ``--model`` takes."""
 
 
-def pruner(name: str, weights: str | Path | None = None, candidates: str = "nn",
-           decision: str = "residual", cut: float | None = None, sets: dict | None = None) -> PrunerMatcher:
-    """The registered matcher ``name`` with ``weights`` (default: the bundled file selected for ``candidates``),
-    deciding by LeCoT's ``decision`` (the paper's ``residual`` by default) and, if given, the logit ``cut``
-    (``CUT_KEYS``), without the RANSAC post-step; ``sets`` are conf values (``--set``) for the keys it has."""
-    if name not in MODELS:
-        raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
-    if name != "lecot" and decision != "residual":
+def preset_kind(name: str) -> str:
+    """The kind of candidates (``wide``, ``ratio-mutual``, ``nn``) pruner preset ``name`` gives its network."""
+    section = PRESETS[name]
+    return candidate_kind({**matchers.get(section["name"]).default_conf, **section})
+
+
+def pruner(name: str, weights: str | Path | None = None, candidates: str | None = None,
+           decision: str | None = None, cut: float | None = None, sets: dict | None = None) -> PrunerMatcher:
+    """The matcher of pruner preset ``name`` without its post-step: with ``weights`` if given (else the preset's
+    bundled file), the ``candidates`` of another kind if given (``union``: every 1-NN match), LeCoT's ``decision`` and
+    the logit ``cut`` (``CUT_KEYS``) if given; ``sets`` are conf values (``--set``) for the keys it has."""
+    if name not in PRUNER_PRESETS:
+        raise ValueError(f"unknown model '{name}'; choose from {', '.join(PRUNER_PRESETS)}")
+    section = {k: v for k, v in PRESETS[name].items() if k != "name"}
+    network = PRESETS[name]["name"]
+    if network != "lecot" and decision is not None:
         raise ValueError(f"{name}:{decision}: only lecot has other inlier decisions")
-    conf = {"weights": str(weights) if weights else "bundled", **CANDIDATE_CONF[candidates], "ransac": None}
-    if name == "lecot":
+    conf = {**section, "ransac": None}
+    if weights:
+        conf["weights"] = str(weights)
+    if candidates is not None:
+        conf.update(CANDIDATE_KINDS["nn" if candidates == "union" else candidates])
+    if decision is not None:
         conf["decision"] = decision
     if cut is not None:
-        conf[CUT_KEYS[name]] = cut
-    conf.update(own_sets(name, sets))
-    return matchers.get(name)(conf).eval()
+        conf[CUT_KEYS[network]] = cut
+    conf.update(own_sets(network, sets))
+    return matchers.get(network)(conf).eval()
 
 
 SETTABLE = {"prosac_order": ("prosac",), "amp": ()}
@@ -77,7 +91,7 @@ def parse_sets(assignments: list[str], models: list[str], estimator: str = "rans
     """The ``--set KEY=VALUE`` conf values (YAML scalars) for the matchers of ``models``; a ValueError names an
     assignment without '=', a key not in ``SETTABLE`` or none of ``models`` has, or one ``estimator`` ignores."""
     sets = {}
-    networks = sorted({parse_model_spec(spec)[0] for spec in models})
+    networks = sorted({PRESETS[m]["name"] for m in (parse_model_spec(spec)[0] for spec in models) if m in PRESETS})
     for text in assignments:
         key, eq, value = text.partition("=")
         if not eq or not key:
@@ -106,26 +120,43 @@ def sets_label(sets: dict) -> str:
     return " [" + ", ".join(f"{k}={v}" for k, v in sets.items()) + "]" if sets else ""
 
 
-def parse_model_spec(spec: str) -> tuple[str, str, float | None]:
-    """(network, LeCoT decision, logit cut or None) of a ``--model`` entry ``NAME[:DECISION][@CUT]``."""
+def parse_model_spec(spec: str) -> tuple[str, str | None, float | None]:
+    """(pruner preset, LeCoT decision or None, logit cut or None) of a ``--model`` entry ``PRESET[:DECISION][@CUT]``."""
     head, at, cut = spec.partition("@")
     model, _, decision = head.partition(":")
     try:
-        return model, decision or "residual", float(cut) if at else None
+        return model, decision or None, float(cut) if at else None
     except ValueError:
         raise ValueError(f"--model {spec}: the cut after '@' must be a number, got {cut!r}") from None
 
 
+def network_conf(name: str, weights: str | Path | None) -> dict:
+    """A conf of network ``name`` that loads ``weights`` (a file, or random for None) whatever it was trained for: the
+    candidates the file records (else the wide ones), no post-step, LeCoT ranking by its decision. For using the
+    network alone (training, benchmarks), never for matching."""
+    kinds = recorded_kinds(Path(weights)) if weights else []
+    conf = {"weights": str(weights) if weights else "random", **CANDIDATE_KINDS[kinds[0] if kinds else "wide"],
+            "ransac": None}
+    return {**conf, "prosac_order": "decision"} if name == "lecot" else conf
+
+
 def build_model(name: str, side=()) -> torch.nn.Module:
-    """A fresh network by name, as its matcher builds it, with input channels for the side cues ``side``."""
+    """A fresh network ``name`` (lecot, oanet, cne), as its matcher builds it, with input channels for the side cues
+    ``side``."""
     if name not in MODELS:
         raise ValueError(f"unknown model '{name}'; choose from {', '.join(MODELS)}")
-    return matchers.get(name)({"weights": "random", "side": list(side)}).net
+    return matchers.get(name)({**network_conf(name, None), "side": list(side)}).net
 
 
-def load_model(name: str, weights: str | Path | None = None, candidates: str = "nn") -> torch.nn.Module:
-    """The network of :func:`pruner` (a training checkpoint, or the bundled weights selected for ``candidates``)."""
-    return pruner(name, weights, candidates).net
+def load_model(name: str, weights: str | Path | None = None) -> torch.nn.Module:
+    """The network of pruner preset ``name`` (a bare name is the network's recommended preset) with ``weights``, a
+    file (a training checkpoint, an exported or official file), else the preset's bundled file."""
+    if name not in PRUNER_PRESETS:
+        raise ValueError(f"unknown model '{name}'; choose from {', '.join(PRUNER_PRESETS)}")
+    if weights is None:
+        return pruner(name).net
+    network = PRESETS[name]["name"]
+    return matchers.get(network)(network_conf(network, weights)).net
 
 
 def prune_pair(model: PrunerMatcher, xs: np.ndarray, quantities: dict[str, torch.Tensor]) -> Pruned:
@@ -159,7 +190,7 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
     (:mod:`matchers.estimators`); ``prosac`` samples the kept matches in the matcher's order (:attr:`Pruned.order`;
     their ratio's where the set is too small for the network)."""
     if not isinstance(model, PrunerMatcher):
-        conf = {"decision": decision} if name == "lecot" else {}
+        conf = {**network_conf(name, None), **({"decision": decision} if name == "lecot" else {})}
         model = matchers.get(name).around(model, {**conf, "side": list(side)})
     rows = []
     for p in pairs:
@@ -366,8 +397,9 @@ def headroom_closed(results: list[tuple[str, dict]], estimator: str = "ransac") 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", nargs="*", default=list(MODELS),
-                   help="lecot, oanet, cne, lecot:logit, lecot:residual_or_logit, each with an optional @CUT on the "
-                        "network's logit, e.g. lecot:logit@1 (several allowed)")
+                   help=f"pruner presets ({', '.join(PRUNER_PRESETS)}), LeCoT's with an optional :DECISION "
+                        "(residual, logit, residual_or_logit), each with an optional @CUT on the network's logit, "
+                        "e.g. lecot:logit@1 (several allowed; default: lecot oanet cne)")
     p.add_argument("--weights", nargs="*", default=None, help="one path per --model (default: bundled)")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--max-pairs", type=int, default=None)
@@ -378,11 +410,11 @@ def main(argv=None) -> int:
                    help="cv2.setRNGSeed before each method (OpenCV 5.1's estimators do not draw from it: "
                         "matchers.estimators)")
     p.add_argument("--workers", type=int, default=1, help="evaluate the methods in this many processes")
-    p.add_argument("--candidates", choices=CANDIDATES, default="nn",
-                   help="what the networks see: every 1-NN correspondence (nn, the OANet protocol), only those that "
-                        f"pass hloc's ratio test ({RATIO_THRESHOLD:g}, both ways) and the mutual check (ratio-mutual), "
-                        "every 1-NN correspondence with the ratio-mutual ones kept whatever the network says "
-                        "(union), or those up to the loose ratio without the mutual check (wide)")
+    p.add_argument("--candidates", choices=CANDIDATES, default=None,
+                   help="give every model these candidates instead of its preset's: every 1-NN correspondence (nn), "
+                        f"those that pass hloc's ratio test ({RATIO_THRESHOLD:g}, both ways) and the mutual check "
+                        "(ratio-mutual), those up to the loose ratio without the mutual check (wide), or every 1-NN "
+                        "correspondence with the ratio-mutual ones kept whatever the network says (union)")
     p.add_argument("--estimator", choices=tuple(ESTIMATOR_LABELS), default="ransac",
                    help="the pose estimator (matchers.estimators): OpenCV RANSAC, or USAC's PROSAC (networks' matches "
                         "sampled by their confidence, the baselines' by ascending ratio) or MAGSAC++")
@@ -403,7 +435,8 @@ def main(argv=None) -> int:
         p.error("give one --weights path per --model")
     try:
         for spec in a.model:
-            parse_model_spec(spec)
+            if parse_model_spec(spec)[0] not in PRUNER_PRESETS:
+                raise ValueError(f"--model {spec}: not a pruner preset; choose from {', '.join(PRUNER_PRESETS)}")
         sets = parse_sets(a.set, a.model, "none" if a.no_ransac else a.estimator)
     except ValueError as e:
         p.error(str(e))
@@ -461,7 +494,7 @@ def _run_job(job, spec):
     if fixed:
         needs = "ratio-mutual" if BASELINES.get(name, {}).get("mutual") else "nn"
     else:
-        needs = candidates
+        needs = candidates or preset_kind(parse_model_spec(name)[0])
     try:
         pairs = _load_pairs(data, max_pairs, needs)
     except ValueError as e:
@@ -482,13 +515,13 @@ def _run_job(job, spec):
         except FileNotFoundError as e:
             print(f"skipping {name}: {e}", file=sys.stderr)
             return None
-        rows = evaluate_model(matcher, model, pairs, ransac=ransac, candidates=candidates, estimator=estimator,
-                              draws=draws)
-        if candidates == "ratio-mutual":
-            name = f"{name} on {NN_RATIO_MUTUAL} candidates"
-        elif candidates == "union":
+        rows = evaluate_model(matcher, PRESETS[model]["name"], pairs, ransac=ransac,
+                              candidates=candidates or preset_kind(model), estimator=estimator, draws=draws)
+        if candidates == "union":
             name = f"{name} ∪ {NN_RATIO_MUTUAL}"
-        name += sets_label(own_sets(model, sets))
+        elif candidates is not None:
+            name = f"{name} on {candidates} candidates"
+        name += sets_label(own_sets(PRESETS[model]["name"], sets))
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
     return label, metrics.summarize(rows)

@@ -1,6 +1,6 @@
 """Export a training checkpoint as a small weight file: {'state_dict': fp16 (or fp32) tensors, 'meta': {...}}.
 
-``python -m matchers.training.export --model lecot --ckpt runs/lecot/model_best.pth --out matchers/weights/lecot.pth``.
+``python -m matchers.training.export --model lecot --ckpt runs/lecot/model_best.pth --out outputs/weights/lecot.pth``.
 Casting back to float32 and calling ``load_official`` (or ``load_state_dict`` for CNe) restores the net.
 ``--fp32`` keeps full precision: the weights-only file a training campaign commits to resume from
 (``train --init``) on another machine; no optimizer state.
@@ -16,7 +16,8 @@ import torch
 
 def export(ckpt_path: str | Path, out: str | Path, meta: dict | None = None, fp32: bool = False) -> dict:
     """Write the fp16 (or fp32) state_dict of a checkpoint (integer buffers kept as they are); returns the meta.
-    The checkpoint's side cues go into ``meta.side``, where a matcher with ``side: null`` reads them."""
+    The checkpoint's side cues go into ``meta.side``, where a matcher with ``side: null`` reads them, and its kind of
+    candidates into ``meta.candidates``, which a matcher conf must match."""
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     state = ck["state_dict"]
     dtype = torch.float32 if fp32 else torch.float16
@@ -25,6 +26,9 @@ def export(ckpt_path: str | Path, out: str | Path, meta: dict | None = None, fp3
             "dtype": str(dtype).removeprefix("torch."), "train_args": ck.get("args", {})}
     if ck.get("side"):
         info["side"] = list(ck["side"])
+    candidates = ck.get("candidates") or ck.get("args", {}).get("candidates")
+    if candidates:
+        info["candidates"] = candidates
     info.update(meta or {})
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 """Fit LeCoT's ``fitted`` PROSAC order: a logistic regression of GT consistency on the candidates it keeps.
 
-``python -m matchers.training.fit_order --weights matchers/weights/lecot_wide.pth --data kitti1.h5 temple.h5
---out lecot_wide_fitted.pth`` runs the matcher (wide candidates, its default decision) over the training dumps,
+``python -m matchers.training.fit_order --weights outputs/runs/lecot/model_best.pth --data kitti1.h5 temple.h5
+--out outputs/weights/lecot_fitted.pth`` runs the matcher (wide candidates, its default decision) over the training dumps,
 takes each kept candidate's :data:`matchers.lecot.ORDER_FEATURES` and whether it agrees with the ground truth
 (``ys`` < ``GT_INLIER_THRESHOLD``), and fits one linear score with every pair weighing the same. The output is a copy
 of the weights file whose ``meta.order_weights`` the matcher reads with ``prosac_order: fitted``; only the score's
@@ -21,6 +21,7 @@ from tqdm import tqdm
 from matchers.lecot import ORDER_FEATURES, order_features
 from matchers.nets._checkpoint import _safe_numpy_globals
 from matchers.protocol import GT_INLIER_THRESHOLD
+from matchers.pruner import WEIGHTS_DIR
 
 from .data import candidate_mask, check_candidates, pair_quantities, read_pairs
 from .evaluate import prune_pair, pruner
@@ -30,7 +31,7 @@ def kept_features(weights: str | Path, dumps: Sequence[str | Path], decision: st
                   progress: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(features (M, F) in :data:`ORDER_FEATURES` order, labels (M,), pair index (M,)) of every candidate the
     matcher keeps on the wide candidates of ``dumps``; pairs with too few candidates for the network are left out."""
-    model = pruner("lecot", weights, "wide", decision)
+    model = pruner("lecot", weights, decision=decision, sets={"prosac_order": "decision"})
     thr, cut = model.conf["inlier_threshold"], float(model.conf["logit_threshold"])
     feats, labels, owner = [], [], []
     pair_id = 0
@@ -96,7 +97,7 @@ def write_fitted(weights: str | Path, out: str | Path, order_weights: dict, fit:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--weights", type=Path, default=Path("matchers/weights/lecot_wide.pth"),
+    p.add_argument("--weights", type=Path, default=WEIGHTS_DIR / "lecot.pth",
                    help="an exported LeCoT weights file trained on wide candidates")
     p.add_argument("--data", type=Path, nargs="+", required=True, help="training dumps (format 3), not validation")
     p.add_argument("--out", type=Path, required=True, help="the copy of --weights with meta.order_weights")

@@ -22,14 +22,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+import matchers
 from matchers.base import DeviceError, check_device
-from matchers.lecot import LeCoT
+from matchers.nets._checkpoint import read_meta
+from matchers.presets import CANDIDATE_KINDS, PRESETS
+from matchers.pruner import bundled_weights
 from matchers.protocol import RATIO_THRESHOLD
 from matchers.side import CUES
 
 from . import metrics
 from .data import CorrespondenceDataset, collate, read_pairs
-from .evaluate import build_model, evaluate_model, load_model
+from .evaluate import PRUNER_PRESETS, build_model, evaluate_model, load_model, preset_kind
 from .losses import LOSSES
 
 RELEASED = {"warmup_iters": 100000, "milestones": (200000, 400000), "gamma": 0.4, "warmup_factor": 0.01,
@@ -40,11 +43,6 @@ VAL_METRICS = ("mAP20_noransac", "mAP5_ransac", "mAP5_prosac")
 """``--val-metric``: mAP20° without a robust estimator (the released criterion), or mAP5° of the pose that OpenCV's
 RANSAC or USAC's PROSAC (the pruner presets' post-step, sampling by the network's confidence) fits to the kept
 matches."""
-VAL_DECISION = {"nn": "residual", "ratio-mutual": LeCoT.default_conf["decision"],
-                "wide": LeCoT.default_conf["decision"]}
-"""LeCoT's inlier decision during validation, by candidates: the paper's residual rule on every 1-NN match (the
-OANet protocol, as :mod:`matchers.training.evaluate` scores it), the localization matcher's default decision on
-the NN-ratio or wide candidates it gives the network. OANet and CNe always decide by ``logit > 0``."""
 RESUME_MUST_MATCH = ("model", "candidates", "min_corr", "side")
 """Arguments that decide which pairs a run trains on: ``--resume`` refuses a checkpoint made with other values."""
 
@@ -220,6 +218,7 @@ class State:
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
             "args": args,
             "side": list(args.get("side") or []),
+            "candidates": args.get("candidates"),
             "best_fscore": self.best_f,
         }
         if self.scaler is not None:
@@ -365,7 +364,7 @@ def validate_and_select(state: State, a, val_pairs: list[dict], log: Log, record
         return ""
     prosac = a.val_metric == "mAP5_prosac"
     m = validate(state.net, a.model, val_pairs, a.val_num_corr, ransac=a.val_metric != "mAP20_noransac",
-                 candidates=a.candidates, decision=VAL_DECISION[a.candidates], side=a.side,
+                 candidates=a.candidates, decision=a.decision, side=a.side,
                  estimator="prosac" if prosac else "ransac", draws=a.val_draws)
     if prosac:
         m = {k.replace("_ransac", "_prosac"): v for k, v in m.items()}
@@ -406,7 +405,11 @@ def args_record(a, min_corr: int) -> dict:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--model", required=True, choices=["lecot", "oanet", "cne"])
+    p.add_argument("--model", dest="preset", required=True, choices=PRUNER_PRESETS, metavar="PRESET",
+                   help="the pruner preset to train weights for (matchers/presets.py): its network, and by default its "
+                        "candidates, side cues and (LeCoT) inlier decision in validation; lecot, oanet, cne are the "
+                        "networks' recommended presets, lecot-ratio etc. NN-ratio's matches, lecot-paper etc. the "
+                        "papers' protocol")
     p.add_argument("--train", nargs="+", type=Path, required=True, help="one or more OANet hdf5 dumps")
     p.add_argument("--train-weights", nargs="+", type=float, default=None,
                    help="sampling weight of each --train file (default: uniform over all pairs)")
@@ -414,14 +417,14 @@ def parse_args(argv=None):
     p.add_argument("--iters", type=int, required=True)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--num-corr", type=int, default=None, help="subsample every pair to at most this many")
-    p.add_argument("--candidates", choices=sorted(VAL_DECISION), default="nn",
-                   help="train and validate on every 1-NN correspondence (the papers), only on those passing "
-                        f"ratio {RATIO_THRESHOLD} and the mutual check (ratio-mutual, the '-ratio' presets') or on "
-                        "the wide candidates (the pruners' default presets); LeCoT validates with the paper's "
-                        "residual rule on the first and with the matcher's default decision on the others")
-    p.add_argument("--side", nargs="*", default=[], choices=list(CUES), metavar="CUE",
+    p.add_argument("--candidates", choices=sorted(CANDIDATE_KINDS), default=None,
+                   help="train and validate on every 1-NN correspondence (nn), only on those passing "
+                        f"ratio {RATIO_THRESHOLD} and the mutual check (ratio-mutual) or on the wide candidates "
+                        "(wide); default: the preset's")
+    p.add_argument("--side", nargs="*", default=None, choices=list(CUES), metavar="CUE",
                    help=f"side cues fed as extra input channels ({', '.join(CUES)}; matchers.side), recorded in "
-                        "the checkpoint; --init from weights without them widens the input with zero weights")
+                        "the checkpoint; --init from weights without them widens the input with zero weights; "
+                        "default: those of the preset's bundled weights (none with --side alone)")
     p.add_argument("--min-corr", type=int, default=None,
                    help="drop training pairs with fewer correspondences (default: the network's minimum, x2)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -458,10 +461,25 @@ def parse_args(argv=None):
                    help="interrupt at this iteration (checkpointed; continue with --resume and the same --iters)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    protocol_of(a)
     if a.val_draws < 1 or (a.val_draws > 1 and a.val_metric == "mAP20_noransac"):
         p.error(f"--val-draws {a.val_draws}: a whole number >= 1, above 1 only with --val-metric mAP5_ransac or "
                 "mAP5_prosac")
     return a
+
+
+def protocol_of(a) -> None:
+    """Fill in what ``--model PRESET`` decides: ``a.model`` its network, and unless given, ``a.candidates`` its kind
+    of candidates, ``a.side`` the side cues its bundled file records and ``a.decision`` LeCoT's inlier decision in
+    validation (the preset's; OANet and CNe decide by their logit)."""
+    section = PRESETS[a.preset]
+    a.model = section["name"]
+    if a.candidates is None:
+        a.candidates = preset_kind(a.preset)
+    if a.side is None:
+        a.side = list(read_meta(bundled_weights(a.model, a.candidates)).get("side") or [])
+    conf = {**matchers.get(a.model).default_conf, **section}
+    a.decision = conf["decision"] if a.model == "lecot" else None
 
 
 def train(a) -> dict:
