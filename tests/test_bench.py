@@ -11,7 +11,8 @@ import torch
 from loc_pipeline import match
 from loc_pipeline.bench import kernels as bench
 from loc_pipeline.formats.io import write_pairs
-from matchers.pruner import PAPER_PROTOCOL
+from matchers.presets import PRESETS
+from untrained import PAPER, untrained
 from numerics import SCORE_TOL, assert_decisions_agree
 
 
@@ -30,16 +31,17 @@ def test_quick_writes_json_and_markdown_only_to_out(tmp_path, monkeypatch):
     result = json.loads((tmp_path / "out" / "bench.json").read_text())
     assert {r["matcher"] for r in result["matchers"]} == set(bench.MATCHERS)
     assert all(r["n"] == 64 and r["single"]["ms_per_pair"] > 0 and r["single"]["gflop_per_pair"] > 0
-               for r in result["matchers"] if r["matcher"] != "nearest_neighbor")
+               for r in result["matchers"] if r["matcher"] != "NN-mutual")
     assert {r["method"] for r in result["ransac"]} <= {"opencv", "pycolmap"} and result["ransac"]
     for r in result["match_stage"]["rows"]:
         # batched and one-by-one take different kernels: decisions may flip only rarely and next to the threshold
         assert r["matches0_differing"] <= max(2, 0.02 * r["matches0_entries"]), r
-        if r["matcher"] in SCORE_TOL:
-            assert r["flip_max_distance_from_0.5"] <= SCORE_TOL[r["matcher"]], r
+        network = PRESETS[r["matcher"]]["name"]
+        if network in SCORE_TOL:
+            assert r["flip_max_distance_from_0.5"] <= SCORE_TOL[network], r
     assert result["gemm"]["best_flops"] > 0 and result["machine"]["threads"] == 1
     text = (tmp_path / "out" / "bench.md").read_text()
-    assert "| lecot | 64 |" in text and "--quick" in text and "GFLOP/s" in text
+    assert "| lecot-paper | 64 |" in text and "--quick" in text and "GFLOP/s" in text
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
@@ -70,7 +72,7 @@ def test_batched_match_stage_equals_one_pair_at_a_time(tmp_path, name):
     pairs_path = write_pairs(tmp_path / "pairs.txt", [(a, b) for i, a in enumerate(names) for b in names[i + 1:]])
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     intrinsics = {n: K for n in names[:3]}
-    conf = {"name": name} if name == "nearest_neighbor" else {"name": name, "weights": "random", **PAPER_PROTOCOL}
+    conf = {"name": name} if name == "nearest_neighbor" else {"name": name, **untrained(name, PAPER)}
     stored = {}
     for batch_size in (1, 4):
         torch.manual_seed(0)
@@ -229,8 +231,8 @@ def test_pruner_cost_times_every_step_and_restores_the_pruner():
     originals = (pruner_mod.nearest_neighbors, pruner_mod.normalized_coordinates)
     pair = bench.two_view_pair(200, 0)
     data = [bench.matcher_inputs([pair], torch.device("cpu"))]
-    row = pruner_cost.measure_one("cne", "nn", data, 1, 1e11)
-    assert row["candidates_mean"] == 200 and row["gflop_per_pair"] > 0
+    row = pruner_cost.measure_one("cne-paper", data, 1, 1e11)
+    assert row["candidates_mean"] == 200 and row["gflop_per_pair"] > 0 and row["kind"] == "nn"
     assert set(row["steps_ms"]) == set(pruner_cost.STEPS) and row["steps_ms"]["network"] > 0
     assert sum(row["steps_ms"].values()) == pytest.approx(row["ms_per_pair"])
     assert (pruner_mod.nearest_neighbors, pruner_mod.normalized_coordinates) == originals

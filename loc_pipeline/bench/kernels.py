@@ -1,4 +1,7 @@
-"""Benchmarks: time and peak memory of every matcher and of the match stage, against the machine's GEMM floor.
+"""Benchmarks: time and peak memory of matcher presets and of the match stage, against the machine's GEMM floor.
+
+The rows are presets (:data:`MATCHERS`): hloc's NN-mutual and the pruners under the papers' protocol (``lecot-paper``
+etc.: every 1-NN match of synthetic pairs of N keypoints, the bundled weights, no post-step).
 
 ``python -m loc_pipeline.bench [--device cpu|cuda] [--out DIR] [--sizes 512 1000 2000 4096 8192] [--quick]``
 writes ``bench.json`` and ``bench.md`` to ``--out`` (nothing else). The floor of a model is its FLOPs (FlopCounterMode, with
@@ -7,6 +10,10 @@ Peak memory on CPU is the high-water mark of torch allocations, summed from ``to
 (scratch of MKL/oneDNN outside torch's allocator is not seen); on CUDA ``torch.cuda.max_memory_allocated``.
 """
 from __future__ import annotations
+
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
 
 import argparse
 import json
@@ -29,14 +36,22 @@ import matchers
 from matchers.base import DeviceError, check_device
 from matchers.candidates import nearest_neighbors
 from matchers.protocol import RANSAC_THRESHOLD
-from matchers.pruner import PAPER_PROTOCOL, ransac_filter
+from matchers.presets import PRESETS
+from matchers.pruner import ransac_filter
 
 from .. import match as match_stage
 from .machine import machine, synchronize
 from .tables import loads, markdown_table
 from ..formats.io import write_pairs
 
-MATCHERS = ["nearest_neighbor", "cne", "oanet", "lecot"]
+MATCHERS = ["NN-mutual", "cne-paper", "oanet-paper", "lecot-paper"]
+"""The presets timed by default: hloc's NN-mutual and the pruners under the papers' protocol (every 1-NN match of the
+N keypoints, their bundled weights, no post-step), so that N keypoints are N candidates."""
+BENCH_PRESETS = ("NN-ratio", "NN-mutual", "lecot-paper", "oanet-paper", "cne-paper", "lecot-ratio", "oanet-ratio",
+                 "cne-ratio")
+"""The presets ``--matchers`` takes: those whose inputs the synthetic pairs hold (no scales or orientations)."""
+PROFILED = "lecot-paper"
+"""The preset whose time is broken down by op and by thread count."""
 SIZES = [512, 1000, 2000, 4096, 8192]
 IMAGE_SIZE = (1536.0, 1024.0)
 FOCAL = 1200.0
@@ -150,9 +165,9 @@ def matcher_inputs(pairs: list[dict], device: torch.device) -> dict:
 
 
 def build(name: str, device: torch.device):
-    conf = {} if name == "nearest_neighbor" else {"weights": "random", **PAPER_PROTOCOL}
-    torch.manual_seed(0)
-    return matchers.get(name)(conf).eval().to(device)
+    """The matcher of preset ``name`` on ``device``."""
+    section = dict(PRESETS[name])
+    return matchers.get(section.pop("name"))(section).eval().to(device)
 
 
 def batch_for(n: int, quick: bool) -> int:
@@ -292,7 +307,7 @@ def bench_match_stage(names, work: Path, quick: bool, keypoints: int, batch_size
     pairs_path = write_pairs(work / "pairs.txt", pairs)
     rows = []
     for name in names:
-        conf = {"name": name} if name == "nearest_neighbor" else {"name": name, "weights": "random", **PAPER_PROTOCOL}
+        conf = dict(PRESETS[name])
         best = {}
         for _ in range(repeats):
             for b in (1, batch_size):
@@ -320,7 +335,7 @@ def bench_match_stage(names, work: Path, quick: bool, keypoints: int, batch_size
 
 def lecot_profile(n: int, device: torch.device, top: int = 8) -> list[dict]:
     """Where LeCoT's time goes at ``n``: the ops with the most self time in one forward (torch.profiler)."""
-    model = build("lecot", device)
+    model = build(PROFILED, device)
     data = matcher_inputs([two_view_pair(n, 0)], device)
     model(data)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
@@ -338,7 +353,7 @@ def thread_scaling(n: int, device: torch.device, quick: bool, log) -> list[dict]
     if device.type != "cpu":
         return []
     threads = torch.get_num_threads()
-    model = build("lecot", device)
+    model = build(PROFILED, device)
     data = matcher_inputs([two_view_pair(n, 0)], device)
     with FlopCounterMode(display=False, custom_mapping=_flop_mapping()) as counter:
         model(data)
@@ -379,7 +394,7 @@ def markdown(result: dict) -> str:
              f"- peak memory: {result['memory_method']}",
              f"- synthetic pairs: {IMAGE_SIZE[0]:.0f}x{IMAGE_SIZE[1]:.0f}, f = {FOCAL:.0f} px, "
              f"{INLIER_RATIO:.0%} inliers, descriptors make the 1-NN candidate the true one; K given; "
-             "pruners run random weights (speed only)", "",
+             "the pruners run their bundled weights", "",
              "### Matchers (N keypoints per image = N candidates)", ""]
     lines += markdown_table(["matcher", "N", "ms/pair, 1 per forward", "ms/pair, batched (B)", "GFLOP/pair",
                              "floor ms", "x floor (1 / B)", "peak MiB (1 / B)", "net MiB"],
@@ -434,10 +449,10 @@ def targets(result: dict) -> list[dict]:
     """The issue's goals, checked against this run where it measured them."""
     out = []
     rows = {(r["matcher"], r["n"]): r for r in result["matchers"]}
-    if ("lecot", 2000) in rows:
-        x = rows["lecot", 2000]["single"]["x_floor"]
+    if (PROFILED, 2000) in rows:
+        x = rows[PROFILED, 2000]["single"]["x_floor"]
         out.append({"target": "LeCoT N=2000 within 1.5x of its FLOP floor", "measured": f"{x:.2f}x", "met": x <= 1.5})
-    lecot = sorted((n, r) for (name, n), r in rows.items() if name == "lecot")
+    lecot = sorted((n, r) for (name, n), r in rows.items() if name == PROFILED)
     if len(lecot) >= 2:
         (n_lo, lo), (n_hi, hi) = lecot[0], lecot[-1]
         for what, peak_lo, peak_hi in (("net", lo.get("net_peak_mib"), hi.get("net_peak_mib")),
@@ -445,8 +460,8 @@ def targets(result: dict) -> list[dict]:
             grow = (peak_hi or 0) / max(peak_lo or 0, 1e-9)
             out.append({"target": f"LeCoT {what} memory linear in N: N x{n_hi / n_lo:.0f} ({n_lo} -> {n_hi})",
                         "measured": f"memory x{grow:.1f}", "met": grow <= 1.5 * n_hi / n_lo})
-    if ("lecot", 8192) in rows:
-        peak = rows["lecot", 8192]["single"]["peak_mib"]
+    if (PROFILED, 8192) in rows:
+        peak = rows[PROFILED, 8192]["single"]["peak_mib"]
         out.append({"target": "LeCoT N=8192 peak under 2 GiB", "measured": f"{peak:.0f} MiB", "met": peak < 2048})
     for r in result.get("match_stage", {"rows": []})["rows"]:
         out.append({"target": f"match stage ({r['matcher']}) batched >= 2x one pair at a time",
@@ -464,7 +479,8 @@ def parse_args(argv):
                         help="folder for bench.json and bench.md, the only files written (default outputs/bench)")
     parser.add_argument("--sizes", type=int, nargs="+")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, one repeat: a smoke test")
-    parser.add_argument("--matchers", nargs="+", default=MATCHERS, choices=matchers.available())
+    parser.add_argument("--matchers", nargs="+", default=MATCHERS, choices=BENCH_PRESETS,
+                        help="presets to time (default: " + " ".join(MATCHERS) + ")")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     parser.add_argument("--repeats", type=int, help="timed calls per measurement, at most (default 5, quick 1)")
     parser.add_argument("--budget", type=float, default=2.0, help="seconds after which repeats stop")
@@ -481,7 +497,7 @@ def bench_rest(result: dict, args, sizes, repeats, budget, keypoints, device, lo
     with tempfile.TemporaryDirectory(dir=args.out) as work:
         result["match_stage"] = bench_match_stage(args.matchers, Path(work), args.quick, keypoints, args.batch_size,
                                                   1 if args.quick else 3, device, log)
-    if "lecot" in args.matchers:
+    if PROFILED in args.matchers:
         result["lecot_profile_n"] = 2000 if 2000 in sizes else sizes[len(sizes) // 2]
         result["lecot_profile"] = lecot_profile(result["lecot_profile_n"], device)
         result["thread_scaling"] = thread_scaling(result["lecot_profile_n"], device, args.quick, log)

@@ -1,8 +1,9 @@
 """``python -m loc_pipeline.bench --pruner-cost``: where a pruner's time per pair goes, on real features.
 
-Every pruner (``--matchers``, bundled weights) runs with each kind of candidates (``ratio-mutual``: the default
-conf; ``wide``: ratio 0.95, no mutual check; ``nn``: every 1-NN match, ``small_input: none``) on real pairs of
-neighbouring Strecha photos at each ``--keypoints``, one pair per forward. Each step of
+Every pruner preset of ``--matchers`` (bundled weights; by default the pruners' recommended presets ``lecot``,
+``oanet``, ``cne`` on the wide candidates with PROSAC, their ``-ratio`` variants on NN-ratio's matches and their
+``-paper`` variants on every 1-NN match) runs on real pairs of neighbouring Strecha photos at each ``--keypoints``,
+one pair per forward. Each step of
 ``matchers.pruner.PrunerMatcher._forward`` is timed by wrapping it for the run: the nearest-neighbour kernel, the
 candidate rule (``given``), the coordinates' normalization, the side quantities, the network, the decision, and
 what is left (gathering the candidates, writing the matches, the rest of ``prune``). The network's FLOPs over
@@ -29,14 +30,15 @@ import torch
 
 import matchers
 import matchers.pruner as pruner_mod
-from matchers.pruner import PAPER_PROTOCOL, WIDE_PROTOCOL
+from matchers.presets import PRESETS
 
 from .kernels import Instrumented, gemm_rate
 from .machine import machine
 from .peer import DEFAULT_IMAGES
 from .tables import machine_line, markdown_table
 
-KINDS = {"ratio-mutual": {}, "wide": dict(WIDE_PROTOCOL), "nn": dict(PAPER_PROTOCOL)}
+PRUNER_PRESETS = [name for name, section in PRESETS.items() if section["name"] in pruner_mod.BUNDLED]
+"""The presets ``--matchers`` takes, all of them by default."""
 STEPS = ("nearest_neighbors", "given", "normalize", "quantities", "network", "decide", "other")
 
 
@@ -81,9 +83,10 @@ def pair_data(features: Path, images: Path, num_pairs: int) -> list[dict]:
     return data
 
 
-def measure_one(name: str, kind: str, data: list[dict], repeats: int, floor_rate: float) -> dict:
-    """Time per pair and per step of one pruner with one kind of candidates over the pairs ``data``."""
-    model = matchers.get(name)(dict(KINDS[kind])).eval()
+def measure_one(name: str, data: list[dict], repeats: int, floor_rate: float) -> dict:
+    """Time per pair and per step of pruner preset ``name`` over the pairs ``data``."""
+    section = dict(PRESETS[name])
+    model = matchers.get(section.pop("name"))(section).eval()
     counts = [int(model.given(pruner_mod.nearest_neighbors(d["descriptors0"], d["descriptors1"])).sum())
               for d in data]
     instrumented = Instrumented(torch.device("cpu"))
@@ -102,7 +105,7 @@ def measure_one(name: str, kind: str, data: list[dict], repeats: int, floor_rate
     totals["other"] = total - sum(totals.values())
     ms = 1e3 * total / calls
     floor_ms = 1e3 * flops / floor_rate
-    return {"matcher": name, "kind": kind, "candidates_mean": statistics.mean(counts),
+    return {"matcher": name, "kind": pruner_mod.candidate_kind(model.conf), "candidates_mean": statistics.mean(counts),
             "candidates_range": [min(counts), max(counts)], "ms_per_pair": ms,
             "steps_ms": {s: 1e3 * totals[s] / calls for s in STEPS}, "gflop_per_pair": flops / 1e9,
             "floor_ms": floor_ms, "x_floor": ms / floor_ms if floor_ms else None,
@@ -131,8 +134,8 @@ def parse_args(argv):
     parser.add_argument("--images", type=Path, default=DEFAULT_IMAGES,
                         help="a Strecha scene's images/ (default ../shared/data/strecha/fountain-P11/images)")
     parser.add_argument("--keypoints", type=int, nargs="+", default=[1024, 4096])
-    parser.add_argument("--matchers", nargs="+", default=["lecot", "oanet", "cne"], choices=list(pruner_mod.BUNDLED))
-    parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS))
+    parser.add_argument("--matchers", nargs="+", default=PRUNER_PRESETS, choices=PRUNER_PRESETS, metavar="PRESET",
+                        help="pruner presets (default: " + " ".join(PRUNER_PRESETS) + ")")
     parser.add_argument("--pairs", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
@@ -159,10 +162,10 @@ def main(argv: list[str] | None = None) -> int:
         features = extract.main({"max_keypoints": keypoints}, args.images, args.out / f"features-{keypoints}.h5",
                                 names)
         data = pair_data(features, args.images, args.pairs)
-        for name, kind in itertools.product(args.matchers, args.kinds):
-            row = {"keypoints": keypoints, **measure_one(name, kind, data, args.repeats, result["gemm"]["best_flops"])}
+        for name in args.matchers:
+            row = {"keypoints": keypoints, **measure_one(name, data, args.repeats, result["gemm"]["best_flops"])}
             result["rows"].append(row)
-            print(f"{keypoints} {name} {kind}: {row['candidates_mean']:.0f} candidates, {row['ms_per_pair']:.1f} ms "
+            print(f"{keypoints} {name}: {row['candidates_mean']:.0f} candidates, {row['ms_per_pair']:.1f} ms "
                   f"per pair, network {row['steps_ms']['network']:.1f} ms", flush=True)
             text = write(result, args.out)
     print(text)
