@@ -9,6 +9,10 @@ skipped, so a section run twice recomputes nothing. Sections that need ``../shar
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import argparse
 import re
 import shlex

@@ -24,6 +24,10 @@ labels from the SfM poses), all read by ``loc_pipeline.datasets``; and pure-geom
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import argparse
 import itertools
 import sys

@@ -7,6 +7,10 @@ float16 rounds them to 1 px above 1024).
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import argparse
 import itertools
 import logging

@@ -6,6 +6,10 @@ resolved config, versions, stage timings and peak memory, evaluation). Every sta
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import argparse
 import functools
 import logging

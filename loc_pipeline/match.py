@@ -8,6 +8,10 @@ equal input shapes into one forward; the stored matches are the same as one pair
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import argparse
 import json
 import logging

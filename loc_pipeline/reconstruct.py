@@ -17,6 +17,10 @@ then share that camera; its focal length is refined only with ``--refine-intrins
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import argparse
 import logging
 import shutil

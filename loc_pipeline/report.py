@@ -9,6 +9,10 @@ says how to install it. ``localize`` writes it after every run (``--no-report`` 
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import argparse
 import base64
 import datetime

@@ -6,6 +6,12 @@ from pathlib import Path
 
 import pytest
 
+from loc_pipeline.runtime.cli import configure_process
+
+# The test session owns its process, as a command does: OpenMP's wait policy set before a test module loads torch,
+# and pycolmap logging errors only, as in the commands the tests run in this process.
+configure_process()
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
 

@@ -2,6 +2,11 @@
 match-stage benchmark, with ``--scale`` the map-size benchmark, with ``--pruner-cost`` the pruners' steps on real
 features, with ``--peer`` the nearest-neighbour kernel against an hloc checkout,
 with ``--peer`` and ``--e2e`` the whole pipeline against hloc's on a Strecha split."""
+
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import sys
 
 if "--peer" in sys.argv[1:] and "--e2e" in sys.argv[1:]:

@@ -15,6 +15,10 @@ Aachen images when ../shared has them) give the plan for Aachen v1.1.
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # a command: its process set up before torch and pycolmap load OpenMP
+    from loc_pipeline.runtime.cli import configure_process
+    configure_process()
+
 import argparse
 import json
 import os
