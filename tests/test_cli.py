@@ -12,6 +12,8 @@ import pytest
 from loc_pipeline import localize, reconstruct
 from loc_pipeline.formats.io import FormatError
 
+from conftest import TOWN_ARGS, copy_run
+
 FAST = ["--set", "extract.max_keypoints=1024", "--no-report"]
 
 
@@ -21,10 +23,9 @@ def scene(small_town):
 
 
 @pytest.fixture(scope="module")
-def nn_run(scene, tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    assert localize.main(["--dataset", "synthetic", "--data-dir", str(scene), "--outputs", str(out), *FAST]) == 0
-    return out
+def nn_run(town_run):
+    """The session's NN-ratio run of the town (conftest.town_run, also read by test_report and test_executor)."""
+    return town_run
 
 
 def test_end_to_end_writes_results_manifest_and_accuracy(nn_run, capsys):
@@ -41,28 +42,28 @@ def test_end_to_end_writes_results_manifest_and_accuracy(nn_run, capsys):
     assert len(lines) == summary["all"]["num_localized"]
 
 
-def test_rerun_resumes_with_identical_results(nn_run, scene, capsys):
-    before = (nn_run / "results.txt").read_text()
-    assert localize.main(["--dataset", "synthetic", "--data-dir", str(scene), "--outputs", str(nn_run), *FAST]) == 0
-    assert (nn_run / "results.txt").read_text() == before
-    manifest = json.loads((nn_run / "manifest.json").read_text())
+def test_rerun_resumes_with_identical_results(nn_run, scene, tmp_path, capsys):
+    run = copy_run(nn_run, tmp_path / "run")  # the shared run stays as it was
+    before = (run / "results.txt").read_text()
+    assert localize.main([*TOWN_ARGS, "--data-dir", str(scene), "--outputs", str(run), "--no-report"]) == 0
+    assert (run / "results.txt").read_text() == before
+    manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["timings_s"]["synthetic/extract"] < 5
 
 
-def test_lecot_runs_end_to_end_with_the_bundled_weights(scene, tmp_path):
+def test_lecot_runs_end_to_end_with_the_bundled_weights(town_lecot_run):
+    """The session's ``--matcher lecot`` run of the town (conftest.town_lecot_run, also checked by test_report)."""
     from matchers.pruner import bundled_weights
     weights = bundled_weights("lecot", "wide")
     assert weights.exists(), f"{weights}: the bundled LeCoT weights belong to the repository"
-    code = localize.main(["--dataset", "synthetic", "--data-dir", str(scene), "--outputs", str(tmp_path),
-                          "--matcher", "lecot", *FAST])
-    assert code == 0
-    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    run = town_lecot_run
+    manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["config"]["matcher"]["name"] == "lecot"
     assert manifest["config"]["matcher"]["weights"] == "bundled"
     with h5py.File(manifest["matches_loc"], "r") as f:
         made_by = json.loads(f.attrs["config"])["matcher"]
     assert made_by["weights_sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
-    assert (tmp_path / "results.txt").read_text().strip()
+    assert (run / "results.txt").read_text().strip()
 
 
 def test_lecot_without_weights_is_refused_before_any_stage(scene, tmp_path, capsys, monkeypatch):
@@ -118,21 +119,33 @@ def test_corrupt_image_named_and_features_kept(scene, tmp_path, capsys):
     assert code == 0
 
 
-def test_empty_pairs_and_absent_images(scene, tmp_path, capsys):
+def started_from(run, out, *patterns):
+    """``out`` holding the files of the shared run ``run`` that match ``patterns``: the stages before a test's error
+    resume from them instead of running again."""
+    out.mkdir()
+    for pattern in patterns:
+        for path in run.glob(pattern):
+            shutil.copy(path, out / path.name)
+    return out
+
+
+def test_empty_pairs_and_absent_images(scene, nn_run, tmp_path, capsys):
     empty = tmp_path / "empty.txt"
     empty.write_text("")
-    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "a"), "--pairs-db", str(empty), *FAST)
+    a, b = (started_from(nn_run, tmp_path / name, "feats-*.h5") for name in "ab")
+    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(a), "--pairs-db", str(empty), *FAST)
     assert code == 2 and "empty.txt" in err
     absent = tmp_path / "absent.txt"
     absent.write_text("db/db_0000.jpg db/not_there.jpg\n")
-    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "b"), "--pairs-db", str(absent), *FAST)
+    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(b), "--pairs-db", str(absent), *FAST)
     assert code == 2 and "not_there.jpg" in err and "absent.txt" in err
 
 
-def test_query_missing_from_pairs(scene, tmp_path, capsys):
+def test_query_missing_from_pairs(scene, nn_run, tmp_path, capsys):
     pairs = tmp_path / "loc.txt"
     pairs.write_text("query/day/day_0000.jpg db/db_0000.jpg\n")
-    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "c"), "--pairs-loc", str(pairs), *FAST)
+    c = started_from(nn_run, tmp_path / "c", "feats-*.h5", "pairs-db.txt", "matches-db-*.h5")
+    code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(c), "--pairs-loc", str(pairs), *FAST)
     assert code == 2 and "loc.txt" in err and "no pairs" in err
 
 

@@ -7,7 +7,6 @@ permitted); the stage tests give the writers a disk whose writes fail with ENOSP
 import errno
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,21 +17,18 @@ from loc_pipeline.formats import io
 from loc_pipeline.formats.h5store import H5Writer
 from loc_pipeline.formats.io import DiskFullError, h5_differences
 
-ARGS = ["--set", "extract.max_keypoints=512", "--no-report"]
+from conftest import tiny_town_cli
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    from loc_pipeline.datasets import synthetic
-    root = tmp_path_factory.mktemp("scene") / "synthetic"
-    synthetic.generate(root, seed=0, num_db=9, num_day=2, num_night=2, width=640, height=480)
-    return root
+def scene(tiny_town):
+    """The session's 9-image town (conftest.tiny_town, also test_reliability's)."""
+    return tiny_town
 
 
 def cli(scene: Path, out: Path) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "loc_pipeline.localize", "--data-dir", str(scene), "--outputs", str(out), *ARGS]
-    return subprocess.run(cmd, env={**os.environ, "LOC_PIPELINE_FLUSH_ITEMS": "4"}, capture_output=True, text=True,
-                          timeout=900)
+    """The CLI at 512 keypoints, items flushed every 4 (conftest.tiny_town_cli)."""
+    return tiny_town_cli(scene, out, capture_output=True, text=True)
 
 
 def mount_tmpfs(mount_point: Path, size: str) -> None:
@@ -73,9 +69,8 @@ def assert_disk_full_reported(run: subprocess.CompletedProcess, out: Path) -> No
     assert not list(out.rglob("*.partial")), "a half-written file was left behind"
 
 
-def test_cli_on_a_full_tmpfs_exits_2_and_resumes_to_the_clean_run(scene, small_fs, tmp_path):
-    clean = tmp_path / "clean"
-    assert cli(scene, clean).returncode == 0
+def test_cli_on_a_full_tmpfs_exits_2_and_resumes_to_the_clean_run(scene, small_fs, tiny_town_clean_run):
+    clean = tiny_town_clean_run  # cli(scene, clean).returncode == 0, once for this test and test_reliability's
     out = small_fs.path / "out"
     first = cli(scene, out)
     assert_disk_full_reported(first, out)

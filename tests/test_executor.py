@@ -15,11 +15,12 @@ from loc_pipeline import config as config_mod, extract, localize, match
 from loc_pipeline.runtime import executor
 from loc_pipeline.formats.io import h5_differences, write_pairs
 
+from conftest import TOWN_ARGS
+
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                 reason="Ray is not installed: pip install -e '.[ray]' (the Makefile's test target does)")
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ["--set", "extract.max_keypoints=1024", "--no-report"]
 RAY = dict(executor.DEFAULT_CONF, name="ray", local_cpus=2, threads=1, chunk_images=4, chunk_pairs=8)
 
 
@@ -72,14 +73,14 @@ def test_local_cluster_listens_on_loopback_only(cluster):
     assert not public, f"Ray listens beyond loopback: {public}"
 
 
-def test_localize_with_ray_gives_identical_results_and_files(scene, cluster, tmp_path):
-    args = ["--dataset", "synthetic", "--data-dir", str(scene), *FAST]
-    assert localize.main([*args, "--outputs", str(tmp_path / "local")]) == 0
+def test_localize_with_ray_gives_identical_results_and_files(scene, town_run, cluster, tmp_path):
+    """The local run is the session's (conftest.town_run: the same options, torch on one thread as the tasks)."""
+    args = [*TOWN_ARGS, "--data-dir", str(scene), "--no-report"]
     assert localize.main([*args, "--outputs", str(tmp_path / "ray"), "--executor", "ray"]) == 0
-    local = json.loads((tmp_path / "local" / "manifest.json").read_text())
+    local = json.loads((town_run / "manifest.json").read_text())
     remote = json.loads((tmp_path / "ray" / "manifest.json").read_text())
-    assert remote["config"]["executor"]["name"] == "ray"
-    assert (tmp_path / "ray" / "results.txt").read_text() == (tmp_path / "local" / "results.txt").read_text()
+    assert local["config"]["executor"]["name"] == "local" and remote["config"]["executor"]["name"] == "ray"
+    assert (tmp_path / "ray" / "results.txt").read_text() == (town_run / "results.txt").read_text()
     for key in ("features", "matches_db", "matches_loc"):
         assert not list((tmp_path / "ray").glob("*.parts")), "parts left behind"
         assert h5_differences(Path(local[key]), Path(remote[key])) == [], key

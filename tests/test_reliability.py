@@ -13,9 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import matchers
-from loc_pipeline.datasets import synthetic
 
-ARGS = ["--set", "extract.max_keypoints=512", "--no-report"]
+from conftest import TINY_TOWN_ARGS, tiny_town_cli
 
 
 def h5_contents(path: Path) -> dict:
@@ -26,27 +25,23 @@ def h5_contents(path: Path) -> dict:
 
 
 def run_cli(scene: Path, out: Path, kill_at: str | None = None, timeout: int = 600) -> int:
-    """Run the CLI in a subprocess; ``kill_at='stage:count'`` makes it SIGKILL itself there (loc_pipeline.runtime.faults)."""
-    cmd = [sys.executable, "-m", "loc_pipeline.localize", "--data-dir", str(scene), "--outputs", str(out), *ARGS]
-    env = {**os.environ, "LOC_PIPELINE_FLUSH_ITEMS": "4"}
-    if kill_at:
-        env["LOC_PIPELINE_KILL_AT"] = kill_at
-    return subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=timeout).returncode
+    """Run the CLI in a subprocess (conftest.tiny_town_cli); ``kill_at='stage:count'`` makes it SIGKILL itself there
+    (loc_pipeline.runtime.faults)."""
+    env = {"LOC_PIPELINE_KILL_AT": kill_at} if kill_at else {}
+    return tiny_town_cli(scene, out, env, timeout, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene") / "synthetic"
-    synthetic.generate(root, seed=0, num_db=9, num_day=2, num_night=2, width=640, height=480)
-    return root
+def scene(tiny_town):
+    """The session's 9-image town (conftest.tiny_town, also test_disk_full's)."""
+    return tiny_town
 
 
 KILL_POINTS = ["extract:6", "match:20", "triangulate:0", "localize:2"]
 
 
-def test_sigkill_at_several_points_then_resume_matches_clean_run(scene, tmp_path):
-    clean = tmp_path / "clean"
-    assert run_cli(scene, clean) == 0
+def test_sigkill_at_several_points_then_resume_matches_clean_run(scene, tiny_town_clean_run, tmp_path):
+    clean = tiny_town_clean_run  # run_cli(scene, clean) == 0, once for this test and test_disk_full's
     resumed = tmp_path / "resumed"
     for point in KILL_POINTS:
         assert run_cli(scene, resumed, kill_at=point) == -signal.SIGKILL, point
@@ -127,7 +122,8 @@ def test_same_inputs_same_matches(name):
 def test_second_run_on_one_folder_is_refused_until_the_first_dies(scene, tmp_path):
     """Two runs on one --outputs: the second exits at once naming the first; after kill -9 a new run resumes."""
     out = tmp_path / "shared-out"
-    cmd = [sys.executable, "-m", "loc_pipeline.localize", "--data-dir", str(scene), "--outputs", str(out), *ARGS]
+    cmd = [sys.executable, "-m", "loc_pipeline.localize", "--data-dir", str(scene), "--outputs", str(out),
+           *TINY_TOWN_ARGS]
     env = {**os.environ, "LOC_PIPELINE_FLUSH_ITEMS": "4", "LOC_PIPELINE_PAUSE_AT": "match:8"}
     first = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:

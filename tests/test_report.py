@@ -13,8 +13,8 @@ import pytest
 from loc_pipeline import localize, report
 
 from browser import DevTools, chromium_path, open_page
+from conftest import TOWN_ARGS, copy_run
 
-FAST = ["--set", "extract.max_keypoints=1024"]
 READY = "document.body.dataset.scenesReady >= 1"
 
 
@@ -24,10 +24,10 @@ def plotly_missing() -> bool:
 
 
 @pytest.fixture(scope="module")
-def run_dir(small_town, tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    assert localize.main(["--dataset", "synthetic", "--data-dir", str(small_town), "--outputs", str(out), *FAST]) == 0
-    return out
+def run_dir(town_run):
+    """The session's NN-ratio run of the town, report included (conftest.town_run); a test that rewrites its files
+    works on a copy."""
+    return town_run
 
 
 @pytest.fixture(scope="module")
@@ -101,18 +101,17 @@ def test_query_poses_carry_errors_inliers_and_ground_truth(run_dir, small_town):
 
 
 def test_report_cli_rewrites_the_page_and_refuses_a_folder_without_manifest(run_dir, tmp_path, capsys):
-    (run_dir / "report.html").unlink()
-    assert report.main([str(run_dir), "--max-points", "500"]) == 0
-    assert "500 of" in (run_dir / "report.html").read_text() or "all " in (run_dir / "report.html").read_text()
+    run = copy_run(run_dir, tmp_path / "run")
+    (run / "report.html").unlink()
+    assert report.main([str(run), "--max-points", "500"]) == 0
+    assert "500 of" in (run / "report.html").read_text() or "all " in (run / "report.html").read_text()
     assert report.main([str(tmp_path)]) == 2
     assert "manifest.json: no manifest" in capsys.readouterr().err
 
 
 def test_no_report_skips_it(small_town, run_dir, tmp_path):
-    out = tmp_path / "run"
-    shutil.copytree(run_dir, out, ignore=shutil.ignore_patterns("report.html", ".lock"))
-    assert localize.main(["--dataset", "synthetic", "--data-dir", str(small_town), "--outputs", str(out), *FAST,
-                          "--no-report"]) == 0
+    out = copy_run(run_dir, tmp_path / "run", "report.html")
+    assert localize.main([*TOWN_ARGS, "--data-dir", str(small_town), "--outputs", str(out), "--no-report"]) == 0
     assert not (out / "report.html").exists()
 
 
@@ -120,8 +119,7 @@ def test_page_without_plotly_has_a_note(run_dir, tmp_path, monkeypatch):
     from loc_pipeline.viz import scene3d
     monkeypatch.setattr(scene3d, "plotly_available", lambda: False)
     monkeypatch.setattr("loc_pipeline.viz.plotly_available", lambda: False)
-    out = tmp_path / "run"
-    shutil.copytree(run_dir, out, ignore=shutil.ignore_patterns("report.html", ".lock"))
+    out = copy_run(run_dir, tmp_path / "run", "report.html")
     text = report.write_report(out).read_text()
     assert "needs plotly" in text and "Plotly.newPlot" not in text and "table" in text
 
@@ -149,16 +147,12 @@ def test_reconstruction_folder_gets_a_map_page(run_dir, tmp_path, browser):
     check_in_browser(browser, path, None)
 
 
-def test_lecot_run_report_opens_in_chromium(small_town, run_dir, tmp_path, browser):
-    """The same checks on a LeCoT run (the features reused from the NN run, the matches made by LeCoT)."""
+def test_lecot_run_report_opens_in_chromium(town_lecot_run, browser):
+    """The same checks on a LeCoT run (conftest.town_lecot_run: the features reused from the NN run, the matches
+    made by LeCoT)."""
     if plotly_missing():
         pytest.skip("test_report: plotly not installed (pip install -e '.[report]')")
-    out = tmp_path / "lecot"
-    out.mkdir()
-    for h5 in run_dir.glob("feats-*.h5"):
-        shutil.copy(h5, out / h5.name)
-    assert localize.main(["--dataset", "synthetic", "--data-dir", str(small_town), "--outputs", str(out), *FAST,
-                          "--matcher", "lecot"]) == 0
+    out = town_lecot_run
     assert "lecot" in (out / "report.html").read_text()
     check_in_browser(browser, out / "report.html", out / "table.md")
 
