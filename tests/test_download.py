@@ -63,7 +63,7 @@ class Handler(BaseHTTPRequestHandler):
 def server():
     Handler.files, Handler.drop_after, Handler.log = {}, {}, []
     httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)  # quick shutdown
     thread.start()
     yield f"http://127.0.0.1:{httpd.server_address[1]}/", Handler
     httpd.shutdown()
