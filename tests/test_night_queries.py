@@ -61,16 +61,39 @@ def test_kitti_views_are_colmap_cameras_with_the_gps_ins_centres():
     assert np.allclose(centre, frames[10][1][:, 3])
 
 
-def test_kitti_localization_with_night_queries(tmp_path):
-    seq = shared_path("data", "train", "kitti-2")
-    out = tmp_path / "kitti"
+def localize_kitti_with_night_queries(seq, out, loc_pairs=("--set", "pairs.loc.method=vlad")) -> dict:
+    """The CLI on KITTI excerpt ``seq`` with night twins of its queries (3 folds); the pooled summary."""
     args = ["--dataset", "kitti", "--data-dir", str(seq), "--outputs", str(out), "--no-report", "--folds", "3",
             "--night-queries", "5", "--set", "extract.max_keypoints=1024",
             "--set", "pairs.db.method=poses", "--set", "pairs.db.num_matched=5",
-            "--set", "pairs.loc.method=vlad", "--set", "pairs.loc.num_matched=5"]
+            *loc_pairs, "--set", "pairs.loc.num_matched=5"]
     assert localize.main(args) == 0
-    summary = json.loads((out / "manifest.json").read_text())["evaluation"]["summary"]["pooled"]
+    return json.loads((out / "manifest.json").read_text())["evaluation"]["summary"]["pooled"]
+
+
+@pytest.mark.slow
+def test_kitti_localization_with_night_queries(tmp_path):
+    seq = shared_path("data", "train", "kitti-2")
+    out = tmp_path / "kitti"
+    summary = localize_kitti_with_night_queries(seq, out)
     assert summary["day"]["num_queries"] == summary["night"]["num_queries"] == 51
+    assert summary["day"]["recall"][-1] >= 90.0
+    assert (out / "derived" / "kitti-2" / "night-queries-s5" / "night" / "image_l" / "000000_night.png").exists()
+
+
+def test_kitti_excerpt_localization_with_night_queries(tmp_path):
+    """The same run on the first 12 frames of the excerpt, every query with every database image (the fast
+    counterpart of the test above: VLAD's vocabulary alone takes seconds)."""
+    full = shared_path("data", "train", "kitti-2")
+    seq = tmp_path / "kitti-2"
+    (seq / "image_l").mkdir(parents=True)
+    for i in range(12):
+        (seq / "image_l" / f"{i:06d}.png").symlink_to(full / "image_l" / f"{i:06d}.png")
+    (seq / "poses.txt").write_text("".join(f"{line}\n" for line in (full / "poses.txt").read_text().splitlines()[:12]))
+    (seq / "calib.txt").write_text((full / "calib.txt").read_text())
+    out = tmp_path / "kitti"
+    summary = localize_kitti_with_night_queries(seq, out, ("--set", "pairs.loc.method=exhaustive"))
+    assert summary["day"]["num_queries"] == summary["night"]["num_queries"] == 12
     assert summary["day"]["recall"][-1] >= 90.0
     assert (out / "derived" / "kitti-2" / "night-queries-s5" / "night" / "image_l" / "000000_night.png").exists()
 
