@@ -1,11 +1,12 @@
-# Two commands for a new user: `make demo` (localize the embedded scene) and `make test` (whole suite).
+# Two commands for a new user: `make demo` (localize the embedded scene) and `make test` (the suite without the
+# tests marked slow: minutes). `make test-full` runs every test, slow ones included (CI runs it: .ci/run).
 # Both create .venv and install the project into it when missing.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH ?= torch==2.13.0
 
-.PHONY: demo test install clean results
+.PHONY: demo test test-full install clean results
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,7 +20,10 @@ demo: $(VENV)/.installed
 	$(PY) -m loc_pipeline.localize --dataset synthetic
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not slow" --durations=15
+
+test-full: $(VENV)/.installed
+	$(PY) -m pytest -q --durations=15
 
 # Every table of docs/results.md, regenerated into outputs/results/results.md (hours of CPU; see --list).
 results: $(VENV)/.installed
