@@ -37,7 +37,7 @@ def test_the_average_is_the_element_wise_mean_and_the_matcher_loads_it(tmp_path)
             assert torch.allclose(value.double(), expected, atol=1e-6), key
         else:
             assert torch.equal(value, states[0][key]), key
-    m = matchers.get("lecot")({"weights": str(tmp_path / "soup.pth")})
+    m = matchers.get("lecot")({"weights": str(tmp_path / "soup.pth"), "prosac_order": "decision"})
     assert m.side == tuple(ALL) and m.net.side_channels == 5
 
 

@@ -61,7 +61,7 @@ def test_consistency_cues_are_distances_to_the_kept_sets_median_scale_and_circul
 
 
 def test_lecot_cues_mark_the_survivors_of_each_halving():
-    lecot = matchers.get("lecot")({"weights": "random"})
+    lecot = matchers.get("lecot")({"weights": "random", "prosac_order": "decision"})
     n = 8
     logits = [torch.arange(n, dtype=torch.float32)[None] + k for k in range(2)]
     logits += [torch.tensor([[10.0, 11.0, 12.0, 13.0]]), torch.tensor([[20.0, 21.0, 22.0, 23.0]]),
