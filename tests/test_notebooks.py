@@ -1,19 +1,22 @@
 """The notebooks run headless end to end on small settings, with no cell error and no blank figure.
 
 Each notebook is executed with nbclient in the repository root, parameters passed as environment variables
-(the notebooks read ``NB_*``). One synthetic scene is generated for all three, under a temporary folder.
+(the notebooks read ``NB_*``). They run on the session's small town (conftest.small_town) and its NN-ratio and
+LeCoT runs (conftest.town_run, town_lecot_run); make test-full also runs 01 and 02 on the default town of
+``make demo``, rendered once for the module under a temporary folder, 02 localizing it.
 """
 from __future__ import annotations
 
 import base64
 import io
-import json
 import time
 import zlib  # noqa: F401  (before pycolmap: see loc_pipeline.viz.zlib_works)
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import covisible_pairs
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
@@ -26,17 +29,16 @@ TIMINGS: dict[str, float] = {}
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
+def default_town(tmp_path_factory) -> Path:
+    """The town of ``make demo`` (36 database images, 10 + 10 queries at 800x600)."""
     from loc_pipeline.datasets import synthetic
     return synthetic.generate(tmp_path_factory.mktemp("scene") / "synthetic", seed=0)
 
 
-def covisible_pairs(scene: Path, path: Path, k: int = 4) -> Path:
-    """Each query with its k most covisible database images (scene.json): a small retrieval file."""
-    info = json.loads((scene / "scene.json").read_text())
-    lines = [f"{q} {db}\n" for q, v in sorted(info["query_overlap"].items()) for db, _ in v["covisible"][:k]]
-    path.write_text("".join(lines))
-    return path
+@pytest.fixture(params=["small-town", pytest.param("default-town", marks=pytest.mark.slow)])
+def scene(request) -> Path:
+    """The session's small town and, in make test-full, the default town."""
+    return request.getfixturevalue(request.param.replace("-", "_"))
 
 
 def execute(name: str, env: dict[str, str], monkeypatch, timeout: int = 300):
@@ -97,8 +99,19 @@ def test_01_matches(scene, tmp_path, monkeypatch):
         assert "UNTRAINED" in stream_text(book)
 
 
-def test_02_localization(scene, tmp_path, monkeypatch):
-    pairs_loc = covisible_pairs(scene, tmp_path / "pairs-loc.txt")
+def test_02_localization_of_runs_given(small_town, town_run, town_lecot_run, monkeypatch):
+    """``NB_RUNS``: the figures of runs made before (the session's NN-ratio and LeCoT runs of the small town)."""
+    book = execute("02_localization.ipynb", {"NB_DATA_DIR": str(small_town), "NB_RUNS": f"{town_run},{town_lecot_run}",
+                                             "NB_WORST": "4"}, monkeypatch)
+    check_images(book, 1 + 1 + 2)
+    assert "localizing the embedded scene" not in stream_text(book)
+
+
+@pytest.mark.slow
+def test_02_localization(default_town, tmp_path, monkeypatch):
+    """No ``NB_RUNS``: the notebook localizes the scene with two matchers first."""
+    scene = default_town
+    pairs_loc = covisible_pairs(scene, tmp_path / "pairs-loc.txt", k=4)
     args = (f"--set extract.max_keypoints=1024 --set pairs.db.method=poses --set pairs.db.num_matched=5 "
             f"--pairs-loc {pairs_loc}")
     book = execute("02_localization.ipynb", {"NB_DATA_DIR": str(scene), "NB_OUTPUTS": str(tmp_path / "runs"),
@@ -110,7 +123,9 @@ def test_02_localization(scene, tmp_path, monkeypatch):
 
 
 def test_03_training(tmp_path, monkeypatch):
-    book = execute("03_training.ipynb", {"NB_TINY_ITERS": "8", "NB_EVAL_PAIRS": "4",
+    """A tiny training run (4 iterations, validated at each) and the evaluation on 2 pairs: each pruner costs about
+    a second a pair."""
+    book = execute("03_training.ipynb", {"NB_TINY_ITERS": "4", "NB_EVAL_PAIRS": "2",
                                          "NB_WORK_DIR": str(tmp_path / "work")}, monkeypatch)
     check_images(book, 2)
     assert (tmp_path / "work" / "tiny" / "lecot" / "log.csv").exists()
