@@ -280,19 +280,38 @@ def test_prepare_reads_synthetic_aachen_tree(synthetic_aachen, tmp_path, monkeyp
     assert len(pairs) == sum(min(2, int((row > 0).sum())) for row in counts)
 
 
+def localize_and_submit(root: Path, src: Path, tmp_path: Path, *options: str):
+    """The CLI on the Aachen-shaped tree ``root`` with the GT of its source scene, then a submission from its
+    results: the run's summary, the submission's info and its query names."""
+    from loc_pipeline import localize
+    gt = src / "gt" / "query_poses.txt"
+    out = tmp_path / "out"
+    assert localize.main(["--dataset", "aachen", "--data-dir", str(root), "--gt", str(gt), "--outputs", str(out),
+                          "--no-report", *options]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    summary = manifest["evaluation"]["summary"]["aachen"]
+    (split,) = aachen.prepare("aachen", root, out / "derived", gt=gt)
+    info = submission.write_submission(tmp_path / "submission.txt", split, out / "results.txt")
+    names = [line.split()[0] for line in (tmp_path / "submission.txt").read_text().splitlines()]
+    return summary, info, names
+
+
+def test_cli_end_to_end_on_the_small_synthetic_aachen_tree(synthetic_aachen, tmp_path):
+    """The fast counterpart of the test below: the 6 db images and 2 + 2 queries of ``synthetic_aachen``, 1024
+    keypoints."""
+    root, src, _, _ = synthetic_aachen
+    summary, info, names = localize_and_submit(root, src, tmp_path, "--set", "extract.max_keypoints=1024")
+    # both day queries measured (the night ones fail on 6 db images at 1024 keypoints); one of slack for another CPU
+    assert summary["all"]["num_queries"] == 4 and summary["all"]["num_localized"] >= 1, summary
+    assert info["num_queries"] == 4 and info["num_localized"] == summary["all"]["num_localized"]
+    assert names == [f"day_{i:04d}.jpg" for i in range(2)] + [f"night_{i:04d}.jpg" for i in range(2)]
+
+
 @pytest.mark.slow
 def test_cli_end_to_end_on_synthetic_aachen_tree(tmp_path):
     """The whole CLI on an Aachen-shaped synthetic tree with GT; 36 db images (6 barely overlap)."""
-    from loc_pipeline import localize
     root, src, _, _ = build_aachen_tree(tmp_path, num_db=36, num_day=3, num_night=3)
-    gt = src / "gt" / "query_poses.txt"
-    out = tmp_path / "out"
-    assert localize.main(["--dataset", "aachen", "--data-dir", str(root), "--gt", str(gt), "--outputs", str(out), "--no-report"]) == 0
-    manifest = json.loads((out / "manifest.json").read_text())
-    summary = manifest["evaluation"]["summary"]["aachen"]
+    summary, info, names = localize_and_submit(root, src, tmp_path)
     assert summary["all"]["num_queries"] == 6 and summary["all"]["num_localized"] >= 3, summary
-    (split,) = aachen.prepare("aachen", root, out / "derived", gt=gt)
-    info = submission.write_submission(tmp_path / "submission.txt", split, out / "results.txt")
     assert info["num_queries"] == 6 and info["num_localized"] == summary["all"]["num_localized"]
-    names = [line.split()[0] for line in (tmp_path / "submission.txt").read_text().splitlines()]
     assert names == [f"day_{i:04d}.jpg" for i in range(3)] + [f"night_{i:04d}.jpg" for i in range(3)]
