@@ -1,7 +1,6 @@
 """Sweep a pruner's cut on its logit over a dump, one network pass a pair: the calibration of the inlier decision.
 
-``python -m experiments.cut_sweep --model lecot:logit --data hard20.h5 --candidates wide --cuts 0 0.5 1 2
---draws 10`` prints one row per cut with the relative-pose evaluator's numbers (``matchers.training.evaluate``):
+``python -m experiments.cut_sweep --model lecot:logit --data hard20.h5 --cuts 0 0.5 1 2 --draws 10`` prints one row per cut with the relative-pose evaluator's numbers (``matchers.training.evaluate``):
 precision, recall, the matches kept per pair, mAP5°/mAP20° with RANSAC (or ``--estimator prosac``) as the mean ± sd
 over ``--draws`` draws a pair, and draw 0 alone. Each row is what ``evaluate --model lecot:logit@CUT`` gives,
 without running the network once per cut: the network's outputs are decided again under each cut (LeCoT's
@@ -27,9 +26,10 @@ from matchers.protocol import GT_INLIER_THRESHOLD
 
 from matchers.training import metrics
 from matchers.training.data import candidate_mask, pair_quantities
-from matchers.training.evaluate import (CUT_KEYS, ESTIMATOR_LABELS, _load_pairs, _row, evaluate_baseline,
-                                        parse_model_spec, parse_sets, prediction, prune_pair, pruner, sets_label,
-                                        unpruned)
+from matchers.presets import PRESETS
+from matchers.training.evaluate import (CUT_KEYS, ESTIMATOR_LABELS, PRUNER_PRESETS, _load_pairs, _row,
+                                        evaluate_baseline, parse_model_spec, parse_sets, prediction, preset_kind,
+                                        prune_pair, pruner, sets_label, unpruned)
 
 SWEEP_CANDIDATES = ("nn", "wide", "ratio-mutual")
 NN_RATIO = "NN-ratio"
@@ -101,11 +101,12 @@ def sweep_table(results: dict, spec: str, num_pairs: int, draws: int, knob: str 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True,
-                   help="lecot:logit, lecot:residual_or_logit, oanet, cne, or NN-ratio (its ratio threshold swept)")
+                   help="a pruner preset with LeCoT's :DECISION (lecot:logit, lecot-ratio, oanet, cne-paper, ...), "
+                        "or NN-ratio (its ratio threshold swept)")
     p.add_argument("--no-mutual", action="store_true", help="NN-ratio without the mutual check")
-    p.add_argument("--weights", default=None, help="a weights file (default: the bundled one for --candidates)")
+    p.add_argument("--weights", default=None, help="a weights file (default: the preset's bundled one)")
     p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--candidates", choices=SWEEP_CANDIDATES, default="wide")
+    p.add_argument("--candidates", choices=SWEEP_CANDIDATES, default=None, help="default: the preset's")
     p.add_argument("--cuts", type=float, nargs="+", required=True, help="the cuts on the network's logit")
     p.add_argument("--draws", type=int, default=10, help="draws a pair of the estimator (evaluate --draws)")
     p.add_argument("--estimator", choices=DRAW_METHODS, default="ransac",
@@ -136,15 +137,17 @@ def main(argv=None) -> int:
         p.error(str(e))
     if cut is not None:
         p.error(f"--model {a.model}: give the cuts with --cuts, not '@'")
-    if name not in CUT_KEYS:
-        p.error(f"--model {a.model}: one of {', '.join(CUT_KEYS)} or {NN_RATIO}")
-    if name == "lecot" and decision == "residual":
-        p.error("--model lecot: the paper's residual rule has no logit cut; "
-                "sweep lecot:logit or lecot:residual_or_logit")
-    pairs = _load_pairs(a.data, a.max_pairs, a.candidates)
+    if name not in PRUNER_PRESETS:
+        p.error(f"--model {a.model}: one of {', '.join(PRUNER_PRESETS)} or {NN_RATIO}")
+    network = PRESETS[name]["name"]
     matcher = pruner(name, a.weights, a.candidates, decision, sets=sets)
+    if network == "lecot" and matcher.conf["decision"] == "residual":
+        p.error(f"--model {a.model}: the paper's residual rule has no logit cut; sweep {name}:logit or "
+                f"{name}:residual_or_logit")
+    candidates = a.candidates or preset_kind(name)
+    pairs = _load_pairs(a.data, a.max_pairs, candidates)
     t0 = time.time()
-    results = sweep(matcher, name, pairs, a.cuts, a.candidates, a.draws, a.estimator)
+    results = sweep(matcher, network, pairs, a.cuts, candidates, a.draws, a.estimator)
     spec = a.model + sets_label(sets)
     print(f"{spec} ({a.weights or 'bundled'}): {time.time() - t0:.1f} s", file=sys.stderr)
     print(sweep_table(results, spec, len(pairs), a.draws, estimator=a.estimator))
