@@ -130,6 +130,38 @@ def test_scale_plan_has_a_match_row_for_every_rated_preset():
     assert {"match (NN-ratio)", "match (lecot)", "match (lecot-ratio)"} <= set(hours)
 
 
+def test_scale_rows_plan_and_markdown_from_runs_on_disk(town_run, tmp_path):
+    """The scale bench's rows, plan and markdown from runs already made (the fast counterpart of the test below,
+    which makes them in subprocesses): the session's town run as the local run, a copy of it as the ray-1 run,
+    and a copy with other results as a ray-2 run."""
+    from loc_pipeline.bench import scale as bench_scale
+    from loc_pipeline.bench.machine import machine
+    from conftest import copy_run
+    same, other = copy_run(town_run, tmp_path / "ray-1"), copy_run(town_run, tmp_path / "ray-2")
+    (other / "results.txt").write_text((other / "results.txt").read_text().replace("0", "1", 1))
+    run = {"wall_s": 9.0, "manifest": json.loads((town_run / "manifest.json").read_text()), "command": "localize"}
+    local = bench_scale.summarize(12, "local", run, town_run, None)
+    rows = [local, bench_scale.summarize(12, "ray-1", run, same, town_run),
+            bench_scale.summarize(12, "ray-2", run, other, town_run)]
+    assert rows[1]["identical_to_local"], rows[1]["differences"]
+    assert not rows[2]["identical_to_local"]
+    assert all(local["stages_s"][s] is not None for s in bench_scale.STAGES)
+    assert local["peak_rss_mib"]["extract"] > 0
+    assert local["db_pairs"] == 12 * 11 / 2 and local["loc_pairs"] == 6 * 12, "exhaustive pairs of the town"
+    assert local["stage_total_s"] == round(sum(local["stages_s"].values()), 1)
+    rates = {"extract_img_per_s": 2.0, "nearest_neighbor_pairs_per_s": 40.0, "images": 10, "keypoints": 256,
+             "source": "embedded-town images"}
+    result = {"date": "today", "command": "python -m loc_pipeline.bench --scale", "machine": machine(torch.device("cpu")),
+              "keypoints": 1024, "matcher": "NN-ratio", "rows": rows, "rates": rates, "load_average_end": [1.0] * 3,
+              "seconds": 60.0, "plan": bench_scale.plan(rows, rates)}
+    hours = result["plan"]["hours_1_worker"]
+    assert hours["extract"] > 0 and hours["match (nearest_neighbor)"] > 0
+    assert result["plan"]["efficiency_2_workers"] == pytest.approx(0.5)
+    text = bench_scale.markdown(result)
+    assert "Aachen v1.1" in text and "| 12 | 4 | 66 | 72 | ray-1 |" in text and "| **no** |" in text
+
+
+@pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed: pip install -e '.[ray]'")
 def test_scale_bench_compares_local_and_ray_and_plans_aachen(tmp_path):
     from loc_pipeline.bench import scale as bench_scale
