@@ -6,7 +6,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH ?= torch==2.13.0
 
-.PHONY: demo test test-full install clean results
+.PHONY: demo test test-full install clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,10 +24,6 @@ test: $(VENV)/.installed
 
 test-full: $(VENV)/.installed
 	$(PY) -m pytest -q --durations=15
-
-# Every table of docs/results.md, regenerated into outputs/results/results.md (hours of CPU; see --list).
-results: $(VENV)/.installed
-	$(PY) -m experiments.results --out outputs/results
 
 clean:
 	rm -rf outputs datasets/synthetic
