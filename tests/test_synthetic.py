@@ -166,7 +166,9 @@ def test_depth_backprojection_and_corners(small, scene):
     assert corners_checked > 0
 
 
-def test_determinism_and_seed(small, tmp_path):
+def test_determinism_and_seed(small, scene, tmp_path, monkeypatch):
+    # the town of seed 0 built by the ``scene`` fixture, not by ``small``'s generate: still two make_scene(0) calls
+    monkeypatch.setattr(synthetic, "make_scene", lambda seed, build=make_scene: scene if seed == 0 else build(seed))
     again = generate(tmp_path / "again", seed=0, **SMALL)
     assert _files(again) == _files(small)
     other = generate(tmp_path / "again", seed=1, **SMALL)
