@@ -48,7 +48,7 @@ print(json.dumps({"seen": seen, "minloglevel": pycolmap.logging.minloglevel}))
 
 COMMANDS = ["loc_pipeline.localize", "loc_pipeline.reconstruct", "loc_pipeline.report", "loc_pipeline.match",
             "loc_pipeline.extract", "loc_pipeline.dump", "loc_pipeline.bench", "loc_pipeline.bench.kernels",
-            "loc_pipeline.bench.amp", "loc_pipeline.bench.scale", "experiments.results"]
+            "loc_pipeline.bench.amp", "loc_pipeline.bench.scale"]
 """The commands that run OpenMP's threads (torch, pycolmap); ``loc_pipeline.datasets.download`` runs neither."""
 
 
