@@ -16,7 +16,9 @@ from loc_pipeline import config, reconstruct
 from loc_pipeline import dump
 
 ARGS = ["--set", "extract.max_keypoints=2048"]
-pytestmark = pytest.mark.slow
+# Structure from motion of whole Strecha scenes takes seconds to tens of seconds each: those tests are slow (make
+# test-full); the parsers, the alignment, the refused camera and the reconstruction of five fountain-P11 images
+# run in make test.
 
 
 def strecha_centers(scene: Path) -> dict[str, np.ndarray]:
@@ -28,18 +30,25 @@ def run_cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, env={**os.environ, **(env or {})}, capture_output=True, text=True, timeout=900)
 
 
-@pytest.fixture(scope="module")
-def fountain(tmp_path_factory):
+@pytest.fixture(scope="module", params=[5, pytest.param(11, marks=pytest.mark.slow)], ids=lambda n: f"{n}-images")
+def fountain(request, tmp_path_factory):
+    """fountain-P11 reconstructed from its first 5 images (seconds) and, in make test-full, from all 11."""
     scene = shared_path("data", "strecha", "fountain-P11")
     out = tmp_path_factory.mktemp("fountain")
+    images = scene / "images"
+    if request.param < 11:
+        images = tmp_path_factory.mktemp("fountain_images")
+        for path in sorted(scene.joinpath("images").glob("*.jpg"))[:request.param]:
+            (images / path.name).symlink_to(path)
     conf = config.load(overrides=["extract.max_keypoints=2048"])
-    return scene, out, reconstruct.run(scene / "images", out, conf)
+    return scene, out, reconstruct.run(images, out, conf)
 
 
 def test_reconstructs_every_strecha_image_within_centimetres(fountain):
     scene, out, manifest = fountain
     stats = manifest["stats"]
-    assert stats["registered"] == stats["images"] == 11 and stats["unregistered"] == []
+    assert stats["registered"] == stats["images"] == len(list(Path(manifest["images"]).glob("*.jpg")))
+    assert stats["unregistered"] == []
     assert stats["models"] == 1
     assert stats["mean_reprojection_error_px"] < 1.0 and stats["mean_track_length"] > 2.5
     rec = pycolmap.Reconstruction(str(out / "sfm"))
@@ -57,7 +66,8 @@ def test_sfm_labels_agree_with_ground_truth_labels(fountain):
     scene, out, manifest = fountain
     gt = {Path(v.name).name: v for v in dump.load_strecha(scene).views}
     sfm = {v.name: v for v in dump.load_colmap(scene / "images", out / "sfm").views}
-    names = sorted(gt)
+    names = sorted(sfm)
+    assert len(names) == manifest["stats"]["images"] and set(names) <= set(gt)
     agree, total, rot_err = 0, 0, []
     cache = FeatureCache(Path(manifest["features"]))
     for a, b in [(names[i], names[i + k]) for k in (1, 2) for i in range(len(names) - k)]:
@@ -76,6 +86,7 @@ def test_sfm_labels_agree_with_ground_truth_labels(fountain):
     assert max(rot_err) < 0.5, rot_err
 
 
+@pytest.mark.slow
 def test_disconnected_collection_is_refused_by_name(tmp_path):
     photos = tmp_path / "photos"
     photos.mkdir()
@@ -91,6 +102,7 @@ def test_disconnected_collection_is_refused_by_name(tmp_path):
     assert list((tmp_path / "out").glob("features-*.h5")), "computed features must be kept"
 
 
+@pytest.mark.slow
 def test_killed_reconstruction_resumes(tmp_path):
     images = shared_path("data", "strecha", "Herz-Jesus-P8", "images")
     out = tmp_path / "out"
@@ -131,6 +143,7 @@ def test_similarity_alignment_recovers_a_known_transform():
     assert s == pytest.approx(3.5) and np.allclose(R_est, R) and np.allclose(t, [1.0, -2.0, 0.5])
 
 
+@pytest.mark.slow
 def test_custom_dataset_without_reference_builds_the_map_and_localizes(tmp_path):
     """--dataset custom --images --queries, no --reference: SfM of the other images, then localization."""
     from loc_pipeline import localize
