@@ -11,8 +11,9 @@ ten PROSAC draws a pair, the relative-pose evaluator's rows (``matchers.training
   logistic regression of GT consistency on the kept candidates of the ``--fit`` dumps, every pair weighing the
   same); ``…@all`` fits on every candidate instead of the kept ones.
 
-The cues beyond the four of LeCoT's ``fitted`` order are the project's experiments, not the matchers' options
-(``matchers/weights/lecot.md``, sixteenth session). The ``--fit`` dumps must be training dumps, not the ones scored.
+The cues beyond the four of LeCoT's ``fitted`` order are experiments, not matcher options: none of them scored
+above the recorded order by more than one pair of hard20. The ``--fit`` dumps must be training dumps, not the ones
+scored.
 """
 from __future__ import annotations
 

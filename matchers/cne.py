@@ -18,7 +18,7 @@ from .pruner import PRUNER_CONF, PrunerMatcher
 
 NGRANSAC_CUT = -1.5
 """Default cut on ``log p + log N`` for NG-RANSAC's networks: the best F-score of ``ngransac-rs-r1.00`` on every 1-NN
-match of the hard validation set hard20 (``docs/nets.md``); it keeps about 8 % of them there."""
+match of the hard validation set hard20 (``docs/nets.md``, "NG-RANSAC's released networks")."""
 
 
 class CNe(PrunerMatcher):

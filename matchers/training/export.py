@@ -2,7 +2,7 @@
 
 ``python -m matchers.training.export --model lecot --ckpt runs/lecot/model_best.pth --out outputs/weights/lecot.pth``.
 Casting back to float32 and calling ``load_official`` (or ``load_state_dict`` for CNe) restores the net.
-``--fp32`` keeps full precision: the weights-only file a training campaign commits to resume from
+``--fp32`` keeps full precision: the weights-only file a long training run commits to resume from
 (``train --init``) on another machine; no optimizer state.
 """
 from __future__ import annotations
@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     p.add_argument("--ckpt", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--meta", type=str, default="{}", help="extra JSON merged into meta")
-    p.add_argument("--fp32", action="store_true", help="keep float32 (a campaign's resumable weights)")
+    p.add_argument("--fp32", action="store_true", help="keep float32 (weights to resume training from with --init)")
     a = p.parse_args(argv)
     info = export(a.ckpt, a.out, {"model": a.model, **json.loads(a.meta)}, fp32=a.fp32)
     print(json.dumps({k: v for k, v in info.items() if k != "train_args"}))
