@@ -1,2 +1,2 @@
 """Research tools run from the repository root (``python -m experiments.<tool>``): sweeps, AdaLAM on a dump, weight
-averages and the regeneration of docs/results.md. Not installed with the product, and not matcher options."""
+averages. Not installed with the product, and not matcher options."""

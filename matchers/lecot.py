@@ -27,8 +27,7 @@ class LeCoT(PrunerMatcher):
       ``inlier_threshold`` (official 1e-4, ``GT_INLIER_THRESHOLD``). A wrong E discards every candidate of the pair.
     - ``logit``: the first block's refined logit over all N candidates above ``logit_threshold`` (0 by default),
       independent of E.
-    - ``residual_or_logit`` (default): either, so a pair with a wrong E keeps what the network trusts
-      (``docs/results.md``).
+    - ``residual_or_logit`` (default): either, so a pair with a wrong E keeps what the network trusts.
 
     The confidence is 0.5 at each rule's threshold (the larger of the two for the union).
 

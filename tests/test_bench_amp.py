@@ -32,7 +32,7 @@ def test_without_bf16_units_the_bench_says_so(tiny, monkeypatch, capsys):
 
 @pytest.mark.skipif(not cpu_has_bf16(), reason="no bf16 units on this CPU")
 def test_bf16_decisions_mostly_agree_with_fp32(tiny, capsys):
-    """bf16 moves a residual across the threshold for a minority of candidates (KITTI-2: 8 %, docs/results.md;
+    """bf16 moves a residual across the threshold for a minority of candidates (KITTI-2: 8 %, docs/benchmarks.md;
     this dump under emulated bf16: 11 %); 75 % agreement is the floor."""
     assert bench_amp.main(["--data", str(tiny), "--n", "128", "--every", "1", "--repeats", "1"]) == 0
     out = capsys.readouterr().out
