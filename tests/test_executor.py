@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -150,32 +151,41 @@ def local_match(pairs, features_path, out):
         torch.set_num_threads(threads)
 
 
-def test_killed_worker_is_retried_and_the_file_is_unchanged(features, tmp_path):
+@pytest.fixture(scope="module")
+def failed_then_resumed(features, tmp_path_factory) -> SimpleNamespace:
+    """A Ray match run that a killed worker fails (no retries), then its rerun with 3 retries in which a worker is
+    killed once more, and the local reference: what each left behind, for the two tests below (every run starts a
+    Ray cluster, about 10 s whatever the pairs: two runs instead of three)."""
     path, names = features
-    pairs = write_pairs(tmp_path / "pairs.txt", all_pairs(names))
-    local_match(pairs, path, tmp_path / "local.h5")
-    marker = tmp_path / "killed"
-    done = run_match_script(tmp_path, pairs, path, tmp_path / "ray.h5", 3,
-                            LOC_PIPELINE_KILL_AT="match:2", LOC_PIPELINE_KILL_MARKER=str(marker))
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert marker.exists(), "no worker was killed"
-    assert h5_differences(tmp_path / "local.h5", tmp_path / "ray.h5") == []
-
-
-def test_failed_tasks_keep_their_parts_and_a_rerun_resumes(features, tmp_path):
-    path, names = features
+    tmp_path = tmp_path_factory.mktemp("ray_kills")
     pairs = write_pairs(tmp_path / "pairs.txt", all_pairs(names))
     failed = run_match_script(tmp_path, pairs, path, tmp_path / "ray.h5", 0, LOC_PIPELINE_KILL_AT="match:3")
-    assert failed.returncode != 0
-    assert "rerun to resume" in failed.stderr, failed.stderr[-3000:]
     parts = list((tmp_path / "ray.h5.parts").glob("part-ray-*.h5"))
-    assert parts and not (tmp_path / "ray.h5").exists()
-    again = run_match_script(tmp_path, pairs, path, tmp_path / "ray.h5", 0)
-    assert again.returncode == 0, again.stderr[-3000:]
-    resumed = [line for line in again.stderr.splitlines() if "already done" in line]
-    assert resumed and " 0 already done" not in resumed[-1], resumed
+    merged_after_failure = (tmp_path / "ray.h5").exists()
+    marker = tmp_path / "killed"
+    again = run_match_script(tmp_path, pairs, path, tmp_path / "ray.h5", 3,
+                             LOC_PIPELINE_KILL_AT="match:2", LOC_PIPELINE_KILL_MARKER=str(marker))
     local_match(pairs, path, tmp_path / "local.h5")
-    assert h5_differences(tmp_path / "local.h5", tmp_path / "ray.h5") == []
+    return SimpleNamespace(failed=failed, parts=parts, merged_after_failure=merged_after_failure, again=again,
+                           killed=marker.exists(), ray=tmp_path / "ray.h5", local=tmp_path / "local.h5")
+
+
+def test_killed_worker_is_retried_and_the_file_is_unchanged(failed_then_resumed):
+    run = failed_then_resumed
+    assert run.again.returncode == 0, run.again.stderr[-3000:]
+    assert run.killed, "no worker was killed"
+    assert h5_differences(run.local, run.ray) == []
+
+
+def test_failed_tasks_keep_their_parts_and_a_rerun_resumes(failed_then_resumed):
+    run = failed_then_resumed
+    assert run.failed.returncode != 0
+    assert "rerun to resume" in run.failed.stderr, run.failed.stderr[-3000:]
+    assert run.parts and not run.merged_after_failure
+    assert run.again.returncode == 0, run.again.stderr[-3000:]
+    resumed = [line for line in run.again.stderr.splitlines() if "already done" in line]
+    assert resumed and " 0 already done" not in resumed[-1], resumed
+    assert h5_differences(run.local, run.ray) == []
 
 
 def test_config_and_missing_ray_are_refused_by_name(monkeypatch):
