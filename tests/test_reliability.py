@@ -67,6 +67,8 @@ def model(name):
     if PRUNERS[name] is None:
         torch.manual_seed(0)
         conf = {} if name == "nearest_neighbor" else {"weights": "random", "small_input": "nn"}
+        if name == "lecot":
+            conf["prosac_order"] = "decision"  # its default, 'fitted', reads its weights from a weights file
         PRUNERS[name] = matchers.get(name)(conf).eval()
     return PRUNERS[name]
 
