@@ -71,7 +71,7 @@ def test_lecot_without_weights_is_refused_before_any_stage(scene, tmp_path, caps
     monkeypatch.setattr(matchers.pruner, "WEIGHTS_DIR", tmp_path / "no-weights")
     code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "a"), "--matcher", "lecot",
                         *FAST)
-    assert code == 2 and "--set matcher.weights" in err and str(tmp_path / "no-weights" / "lecot_wide.pth") in err, err
+    assert code == 2 and "--set matcher.weights" in err and str(tmp_path / "no-weights" / "lecot.pth") in err, err
     assert "matcher.weights=random" in err, "the message says how to run untrained on purpose"
     assert not list((tmp_path / "a").glob("feats-*")), "refused before extracting anything"
     code, err = run_err(capsys, "--data-dir", str(scene), "--outputs", str(tmp_path / "b"), "--matcher", "lecot",
@@ -151,9 +151,9 @@ def test_query_missing_from_pairs(scene, nn_run, tmp_path, capsys):
 
 def test_matcher_presets_on_the_command_line(tmp_path, capsys):
     code, err = run_err(capsys, "--outputs", str(tmp_path), "--matcher", "lowe")
-    assert code == 2 and "unknown matcher preset 'lowe'" in err and "NN-mutual" in err and "lecot-paper" in err
+    assert code == 2 and "unknown matcher 'lowe'" in err and "NN-mutual" in err and "lecot-paper" in err
     text = " ".join(localize.build_parser().format_help().split())
-    assert "'nearest_neighbor' is NN-ratio" in text and "NN-mutual" in text and "cne-paper" in text
+    assert "'nearest_neighbor' alone is hloc's mutual check" in text and "NN-mutual" in text and "cne-paper" in text
     from loc_pipeline import reconstruct
     assert "lecot-paper" in " ".join(reconstruct.build_parser().format_help().split())
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from loc_pipeline import config, extract, match, pairs
 
@@ -140,6 +141,10 @@ def town_features(small_town, tmp_path_factory) -> tuple[Path, Path]:
     return features, pairs.exhaustive(out / "pairs.txt", names)
 
 
+THREADS = 1
+"""Torch threads of both runs: the networks' rounding, hence a decision at a threshold, depends on the count."""
+
+
 @pytest.fixture(scope="module")
 def hloc_matches(town_features, tmp_path_factory) -> dict[str, Path]:
     """hloc's ``match_features`` with ``{'name': hloc_name(PRESET)}`` for every preset, in one process that imports
@@ -149,6 +154,8 @@ def hloc_matches(town_features, tmp_path_factory) -> dict[str, Path]:
     root = stand_in_hloc(tmp_path_factory.mktemp("checkout"))
     out = {preset: root / f"{hloc_name(preset)}.h5" for preset in PRESETS}
     script = textwrap.dedent(f"""
+        import torch
+        torch.set_num_threads({THREADS})
         import matchers
         assert matchers.register_with_hloc()
         from hloc import match_features
@@ -168,7 +175,12 @@ def test_hloc_match_features_writes_the_matches_of_the_cli_preset(preset, town_f
     ``--matcher NAME`` keep the same matches with the same scores on every pair (hloc stores int16 and float16)."""
     features, pairs_path = town_features
     conf = config.load(matcher=preset)["matcher"]
-    ours = match.main(conf, pairs_path, features, tmp_path / "ours.h5")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(THREADS)
+    try:
+        ours = match.main(conf, pairs_path, features, tmp_path / "ours.h5")
+    finally:
+        torch.set_num_threads(threads)
     with h5py.File(ours, "r") as a, h5py.File(hloc_matches[preset], "r") as b:
         keys = sorted(f"{k}/{k1}" for k in b for k1 in b[k])
         assert len(keys) == 6

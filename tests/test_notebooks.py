@@ -128,4 +128,4 @@ def test_03_training(tmp_path, monkeypatch):
     book = execute("03_training.ipynb", {"NB_TINY_ITERS": "4", "NB_EVAL_PAIRS": "2",
                                          "NB_WORK_DIR": str(tmp_path / "work")}, monkeypatch)
     check_images(book, 2)
-    assert (tmp_path / "work" / "tiny" / "lecot" / "log.csv").exists()
+    assert (tmp_path / "work" / "tiny" / "lecot-paper" / "log.csv").exists()

@@ -165,7 +165,8 @@ def test_pose_errors_and_failures():
 
 
 def test_bundled_model_beats_nn_ransac(tmp_path):
-    """The papers' protocol (every 1-NN match, the -paper presets' files) on real pairs of castle-P19."""
+    """The papers' protocol (every 1-NN match, the -paper presets' files) on real pairs of castle-P19, at 2048
+    keypoints (LeCoT's attention over every 1-NN match of 4096 costs 2 s a pair)."""
     castle = SHARED / "data" / "strecha" / "castle-P19"
     if not castle.is_dir():
         pytest.skip(f"real data not found at {castle} (the shared data folder is absent on this machine)")
@@ -178,8 +179,8 @@ def test_bundled_model_beats_nn_ransac(tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     source = tdump.load_strecha(castle)
-    source.views = source.views[:6]
-    settings = tdump.Settings(tdump.extract_conf(config.load()), tmp_path)
+    source.views = source.views[:5]
+    settings = tdump.Settings(tdump.extract_conf(config.load(overrides=["extract.max_keypoints=2048"])), tmp_path)
     pairs = tdump.dump_source(source, settings, np.random.default_rng(0))
     assert len(pairs) >= 6
     cv2.setRNGSeed(0)
