@@ -1,7 +1,5 @@
-"""The pruning matchers behind hloc's contract: weights policy, degenerate sizes, batching, hloc bridge."""
-import subprocess
-import sys
-import textwrap
+"""The pruning matchers behind hloc's contract: weights policy, degenerate sizes, batching (hloc itself:
+tests/test_hloc.py)."""
 
 import cv2
 import numpy as np
@@ -208,68 +206,6 @@ def test_min_matches_applies_to_a_set_too_small_for_the_network():
 def test_min_matches_must_be_a_whole_number(value):
     with pytest.raises(ConfigError, match="min_matches"):
         matchers.get("lecot")(untrained("lecot", min_matches=value))
-
-
-HLOC_STANDIN = '''
-import inspect, sys
-from abc import ABCMeta, abstractmethod
-from copy import copy
-from torch import nn
-class BaseModel(nn.Module, metaclass=ABCMeta):
-    default_conf = {}
-    required_inputs = []
-    def __init__(self, conf):
-        super().__init__()
-        self.conf = conf = {**self.default_conf, **conf}
-        self.required_inputs = copy(self.required_inputs)
-        self._init(conf)
-    def forward(self, data):
-        for key in self.required_inputs:
-            assert key in data, key
-        return self._forward(data)
-    @abstractmethod
-    def _init(self, conf): ...
-    @abstractmethod
-    def _forward(self, data): ...
-def dynamic_load(root, model):
-    module_path = f"{root.__name__}.{model}"
-    module = __import__(module_path, fromlist=[""])
-    classes = inspect.getmembers(module, inspect.isclass)
-    classes = [c for c in classes if c[1].__module__ == module_path]
-    classes = [c for c in classes if issubclass(c[1], BaseModel)]
-    assert len(classes) == 1, classes
-    return classes[0][1]
-'''
-
-
-def test_register_with_hloc_loads_our_matchers_through_dynamic_load(tmp_path):
-    """With a minimal stand-in reproducing hloc's BaseModel and dynamic_load (hloc is not on PyPI)."""
-    pkg = tmp_path / "hloc"
-    (pkg / "utils").mkdir(parents=True)
-    (pkg / "matchers").mkdir()
-    (pkg / "__init__.py").write_text("")
-    (pkg / "matchers" / "__init__.py").write_text("")
-    (pkg / "utils" / "__init__.py").write_text("")
-    (pkg / "utils" / "base_model.py").write_text(HLOC_STANDIN)
-    script = textwrap.dedent("""
-        import torch, matchers, hloc.matchers
-        from hloc.utils.base_model import dynamic_load
-        assert matchers.register_with_hloc()
-        Model = dynamic_load(hloc.matchers, "lecot")
-        model = Model({"name": "lecot", "weights": "random", "prosac_order": "decision"}).eval()
-        g = torch.Generator().manual_seed(0)
-        d = torch.nn.functional.normalize(torch.randn(1, 128, 64, generator=g), dim=1)
-        out = model({"keypoints0": torch.rand(1, 64, 2) * 300, "keypoints1": torch.rand(1, 64, 2) * 300,
-                     "descriptors0": d, "descriptors1": d, "image_size0": torch.tensor([[640., 480.]]),
-                     "image_size1": torch.tensor([[640., 480.]])})
-        assert out["matches0"].shape == (1, 64)
-        print("ok")
-    """)
-    env_path = f"{tmp_path}"
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"})
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.strip() == "ok"
 
 
 def test_lecot_decisions_residual_logit_and_their_union():

@@ -17,8 +17,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 OTHER_KERNELS = {"ATEN_CPU_CAPABILITY": "default", "LOC_PIPELINE_TEST_THREADS": "3"}
 NOT_KERNEL_SENSITIVE = [
-    # a subprocess with an environment of its own (not OTHER_KERNELS) that checks a shape: 4 s for nothing here
-    "tests/test_matchers.py::test_register_with_hloc_loads_our_matchers_through_dynamic_load",
     # which weights file a conf loads and the kinds the file records: no float compared
     "tests/test_matchers.py::test_bundled_weights_follow_the_candidates",
 ]
