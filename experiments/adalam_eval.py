@@ -101,7 +101,7 @@ def parse_conf(assignments: list[str]) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     p.add_argument("--data", type=Path, required=True, help="an OANet-format dump (format 3)")
     p.add_argument("--max-pairs", type=int, default=None)
     p.add_argument("--seed", type=int, default=0,

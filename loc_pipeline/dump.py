@@ -435,7 +435,7 @@ def reconstruct_for_dump(images: Path, workdir: Path, conf: dict, camera: str | 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     p.add_argument("--dataset", required=True,
                    choices=["strecha", "middlebury", "synthetic", "kitti", "custom", "sfm", "geometric"])
     p.add_argument("--data-dir", nargs="*", type=Path, default=[],

@@ -1,6 +1,6 @@
 """The report of a large run, measured: ``python tests/report_benchmark.py RUN FAKE [--queries 1000]``.
 
-Builds the folder FAKE from a finished run RUN (e.g. the embedded scene's ``outputs/synthetic/nearest_neighbor``)
+Builds the folder FAKE from a finished run RUN (e.g. the embedded scene's ``outputs/synthetic/NN-ratio``)
 with as many queries as asked over the same map: RUN's own queries as they are, plus fake ones placed up to
 3 m and 10° from a real query's ground truth, each with an estimate millimetres off it (so the worst
 queries of the gallery stay RUN's real ones, whose features exist), their errors evaluated by

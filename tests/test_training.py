@@ -170,9 +170,10 @@ def test_bundled_model_beats_nn_ransac(tmp_path):
     castle = SHARED / "data" / "strecha" / "castle-P19"
     if not castle.is_dir():
         pytest.skip(f"real data not found at {castle} (the shared data folder is absent on this machine)")
-    bundled = [m for m in ("lecot", "oanet", "cne") if (WEIGHTS / f"{m}.pth").exists()]
+    from matchers.pruner import bundled_weights
+    bundled = [m for m in ("lecot", "oanet", "cne") if bundled_weights(m, "nn").exists()]
     if not bundled:
-        pytest.skip(f"no bundled weights in {WEIGHTS}")
+        pytest.skip(f"no bundled weights for every 1-NN match in {WEIGHTS}")
     import cv2
     from matchers.training.evaluate import evaluate_baseline, evaluate_model, pruner
 

@@ -472,8 +472,14 @@ def targets(result: dict) -> list[dict]:
     return out
 
 
+MODES = ("The other benchmarks of the command, each with its own --help: --pruner-cost (a pruner's steps on real "
+         "features), --scale (every stage against the map size, local against Ray), --peer hloc DIR (the "
+         "nearest-neighbour kernel against an hloc checkout), --peer hloc DIR --e2e (the pipeline against hloc's).")
+
+
 def parse_args(argv):
-    parser = argparse.ArgumentParser(prog="python -m loc_pipeline.bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m loc_pipeline.bench", description=__doc__.splitlines()[0],
+                                     epilog=MODES)
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--out", type=Path, default=Path("outputs") / "bench",
                         help="folder for bench.json and bench.md, the only files written (default outputs/bench)")
