@@ -1,8 +1,9 @@
 """Sweep a pruner's cut on its logit over a dump, one network pass a pair: the calibration of the inlier decision.
 
-``python -m experiments.cut_sweep --model lecot:logit --data hard20.h5 --cuts 0 0.5 1 2 --draws 10`` prints one row per cut with the relative-pose evaluator's numbers (``matchers.training.evaluate``):
-precision, recall, the matches kept per pair, mAP5°/mAP20° with RANSAC (or ``--estimator prosac``) as the mean ± sd
-over ``--draws`` draws a pair, and draw 0 alone. Each row is what ``evaluate --model lecot:logit@CUT`` gives,
+``python -m experiments.cut_sweep --model lecot:logit --data hard20.h5 --cuts 0 0.5 1 2 --draws 10`` prints one row
+per cut with the relative-pose evaluator's numbers (``matchers.training.evaluate``): precision, recall, the matches
+kept per pair, mAP5°/mAP20° with RANSAC (or ``--estimator prosac``) as the mean ± sd over ``--draws`` draws a pair,
+and draw 0 alone. Each row is what ``evaluate --model lecot:logit@CUT`` gives,
 without running the network once per cut: the network's outputs are decided again under each cut (LeCoT's
 ``logit_threshold``, OANet's and CNe's ``inlier_threshold``). ``--model NN-ratio`` sweeps the baseline's own knob the
 same way, the ratio threshold (``--cuts 0.75 0.8 0.85``, with the mutual check unless ``--no-mutual``), as the
@@ -140,7 +141,8 @@ def main(argv=None) -> int:
     if name not in PRUNER_PRESETS:
         p.error(f"--model {a.model}: one of {', '.join(PRUNER_PRESETS)} or {NN_RATIO}")
     network = PRESETS[name]["name"]
-    matcher = pruner(name, a.weights, a.candidates, decision, sets=sets)
+    order = {"prosac_order": "decision"} if network == "lecot" and a.estimator != "prosac" else {}
+    matcher = pruner(name, a.weights, a.candidates, decision, sets={**order, **sets})
     if network == "lecot" and matcher.conf["decision"] == "residual":
         p.error(f"--model {a.model}: the paper's residual rule has no logit cut; sweep {name}:logit or "
                 f"{name}:residual_or_logit")

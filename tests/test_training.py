@@ -292,7 +292,7 @@ def test_kitti_loader_and_frame_gap_pairs(tmp_path):
 
 def test_evaluate_lecot_decisions_as_rows(tiny_dump, capsys):
     from matchers.training import evaluate as tev
-    if not (WEIGHTS / "lecot.pth").exists():
+    if not (WEIGHTS / "lecot_ratio.pth").exists():
         pytest.skip(f"no bundled LeCoT weights in {WEIGHTS}")
     models = ["lecot-paper", "lecot-paper:logit", "lecot-paper:residual_or_logit"]
     assert tev.main(["--model", *models, "--data", str(tiny_dump), "--max-pairs", "3", "--no-baselines",
@@ -478,3 +478,18 @@ def test_evaluate_sets_a_conf_value_and_names_it(tiny_dump, capsys):
     with pytest.raises(SystemExit):  # RANSAC has no order to change
         tev.main(["--model", "lecot", "--set", "prosac_order=mean", *args])
     assert "only with --estimator prosac" in capsys.readouterr().err
+
+
+def test_evaluate_scores_any_lecot_file_under_ransac_and_names_the_fitted_order_under_prosac(tiny_dump, capsys):
+    """Only PROSAC reads a PROSAC order: under RANSAC the lecot preset scores a file that records no fitted order
+    (here its NN-ratio file, on every 1-NN match); under PROSAC the command stops with one error line that says what
+    to set."""
+    from matchers.training import evaluate as tev
+    args = ["--model", "lecot", "--candidates", "nn", "--data", str(tiny_dump), "--max-pairs", "2", "--no-baselines",
+            "--threads", "1"]
+    assert tev.main(args) == 0
+    assert "| lecot on nn candidates |" in capsys.readouterr().out
+    assert tev.main([*args, "--estimator", "prosac"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: lecot.prosac_order 'fitted' needs meta.order_weights") and "lecot_ratio.pth" in err
+    assert tev.main([*args, "--estimator", "prosac", "--set", "prosac_order=decision"]) == 0

@@ -214,6 +214,7 @@ def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot-paper", "oanet-
     path)}``, e.g. a training run's model_best.pth.
     """
     import cv2
+    from matchers.base import UserError
     from matchers.presets import PRESETS
     from matchers.protocol import RATIO_THRESHOLD
     from matchers.training import evaluate as tev, metrics
@@ -222,9 +223,10 @@ def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot-paper", "oanet-
     results = []
 
     def row(label: str, preset: str, path: Path | None) -> None:
-        cv2.setRNGSeed(seed)
-        rows = tev.evaluate_model(tev.pruner(preset, path), PRESETS[preset]["name"], pairs,
-                                  candidates=tev.preset_kind(preset))
+        network = PRESETS[preset]["name"]
+        cv2.setRNGSeed(seed)  # RANSAC reads no PROSAC order: LeCoT ranks by its decision, for any weights file
+        matcher = tev.pruner(preset, path, sets={"prosac_order": "decision"} if network == "lecot" else None)
+        rows = tev.evaluate_model(matcher, network, pairs, candidates=tev.preset_kind(preset))
         results.append((label, metrics.summarize(rows)))
 
     for preset in models:
@@ -234,7 +236,7 @@ def evaluate_pruners(data: Path, models: Sequence[str] = ("lecot-paper", "oanet-
             continue
         try:
             row(preset, preset, path)
-        except FileNotFoundError as err:
+        except UserError as err:
             warnings.warn(f"{preset}: {err}; left out of the table", stacklevel=2)
     for label, (preset, path) in (checkpoints or {}).items():
         row(label, preset, path)
@@ -255,9 +257,14 @@ def default_pair(root: Path) -> tuple[str, str]:
 
 
 def localize_args(matcher: str, data_dir: Path, outputs: Path, extra: Sequence[str] = ()) -> list[str]:
-    """CLI arguments to localize the synthetic scene with ``matcher`` (pruners untrained, with a warning,
+    """CLI arguments to localize the synthetic scene with preset ``matcher`` (pruners untrained, with a warning,
     when their bundled weights are missing)."""
+    import matchers
     argv = ["--dataset", "synthetic", "--data-dir", str(data_dir), "--outputs", str(outputs), "--matcher", matcher]
-    if matcher_conf(matcher).get("weights") == "random":
+    keys = matchers.section(matcher)
+    conf = matcher_conf(keys.pop("name"), keys)
+    if conf.get("weights") == "random":
         argv += ["--set", "matcher.weights=random"]
+        if "prosac_order" in conf:
+            argv += ["--set", f"matcher.prosac_order={conf['prosac_order']}"]
     return argv + list(extra)

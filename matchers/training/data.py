@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 import torch
 
+from matchers.base import UserError
 from matchers.candidates import stored_candidate_mask
 from matchers.nets.geometry import essential_np
 from matchers.protocol import RATIO_THRESHOLD, WIDE_RATIO_THRESHOLD
@@ -139,6 +140,10 @@ PAIR_QUANTITIES = {"ratio": "ratios", "mutual": "mutuals", "log_scale": "logscal
 """Which dump group holds each side quantity of :func:`matchers.side.candidate_quantities`."""
 
 
+class DumpError(UserError, ValueError):
+    """A dump without what a command asks of it (the reverse ratios of the NN-ratio rule, the side cues' groups)."""
+
+
 def pair_quantities(pair: dict, idx: np.ndarray | None = None) -> dict[str, torch.Tensor]:
     """The side quantities (N,) a dump pair holds, at correspondences ``idx`` (all by default)."""
     out = {}
@@ -156,7 +161,7 @@ def check_side_data(path: str | Path, side) -> None:
     with h5py.File(path, "r") as f:
         missing = sorted(g for g in needed if g not in f or len(f[g]) != len(f["xs"]))
     if missing:
-        raise ValueError(f"{path} has no {', '.join(missing)}, which the side cues {list(side)} need: "
+        raise DumpError(f"{path} has no {', '.join(missing)}, which the side cues {list(side)} need: "
                          "re-dump it with python -m loc_pipeline.dump (format 3)")
 
 
@@ -166,19 +171,21 @@ def _needs_ratios1(source) -> str:
 
 
 def check_candidates(path: str | Path, candidates: str = "nn") -> None:
-    """Refuse, naming the file, a dump that lacks what ``candidates`` needs (``ratios1`` for the NN-ratio rule)."""
+    """Refuse, naming the file, a dump that lacks what ``candidates`` needs (``ratios1`` for the NN-ratio rule; the
+    wide rule reads each keypoint's own ratio only)."""
     if candidates not in CANDIDATES:
         raise ValueError(f"candidates must be one of {', '.join(CANDIDATES)}, got {candidates!r}")
-    if candidates == "nn":
+    if candidates in ("nn", "wide"):
         return
     with h5py.File(path, "r") as f:
         if "ratios1" not in f or len(f["ratios1"]) != len(f["xs"]):
-            raise ValueError(_needs_ratios1(path))
+            raise DumpError(_needs_ratios1(path))
 
 
 def candidate_mask(pair: dict, candidates: str = "nn") -> np.ndarray:
-    """Which 1-NN correspondences of a dump pair a pruner sees: all (``nn``, ``union``), or those hloc's
-    NN-ratio (0.8) with the mutual check keeps (``ratio-mutual``, the matcher's default pre-filter), by
+    """Which 1-NN correspondences of a dump pair a pruner sees: all (``nn``, the ``-paper`` presets'; ``union``),
+    those hloc's NN-ratio (0.8) with the mutual check keeps (``ratio-mutual``, the ``-ratio`` presets'), or those up
+    to ratio 0.95 without the mutual check (``wide``, the pruners' recommended presets'), by
     :func:`matchers.candidates.stored_candidate_mask` on the stored ``ratios``, ``ratios1`` and ``mutuals``: the
     matcher's own candidates up to float rounding of a ratio exactly at the threshold."""
     n = pair["xs"].reshape(-1, 4).shape[0]
@@ -186,7 +193,7 @@ def candidate_mask(pair: dict, candidates: str = "nn") -> np.ndarray:
         return np.ones(n, bool)
     if candidates == "ratio-mutual":
         if "ratios1" not in pair:
-            raise ValueError(_needs_ratios1("this dump pair"))
+            raise DumpError(_needs_ratios1("this dump pair"))
         return stored_candidate_mask(pair["ratios"], pair["mutuals"], pair["ratios1"], RATIO_THRESHOLD, True)
     if candidates == "wide":
         return stored_candidate_mask(pair["ratios"], pair["mutuals"], None, WIDE_RATIO_THRESHOLD, False)

@@ -8,7 +8,10 @@ Each ``--model`` is a pruner preset (:data:`matchers.presets.PRESETS`): ``lecot`
 candidates, its bundled weights and decision), ``lecot-ratio`` the network on NN-ratio's matches, ``lecot-paper`` the
 paper's protocol (every 1-NN match, the residual rule). The network decides as that matcher does
 (:meth:`matchers.pruner.PrunerMatcher.prune`); the evaluator fits the pose itself instead of the preset's post-step
-(``--estimator``), and without RANSAC recovers it from ê on the correspondences the network scores highest.
+(``--estimator``), and without RANSAC recovers it from ê on the correspondences the network scores highest. Only
+PROSAC reads a PROSAC order, so under another estimator LeCoT ranks by its decision and any weights file can be
+scored; with PROSAC the ``lecot`` preset's fitted order needs a file that records one (else ``--set
+prosac_order=decision``).
 ``NAME:DECISION`` changes LeCoT's inlier decision (``lecot:logit``, ``lecot:residual``), ``@CUT`` the cut on the
 network's logit (``lecot:logit@1``, ``oanet@2``: LeCoT's ``logit_threshold``, OANet's and CNe's
 ``inlier_threshold``). On the NN-ratio or wide candidates, recall is counted against every ground-truth inlier of the
@@ -36,25 +39,23 @@ import torch
 import yaml
 
 import matchers
+from matchers.base import USER_ERROR_EXIT, UserError
 from matchers.candidates import stored_candidate_mask
 from matchers.estimators import DRAW_METHODS
 from matchers.protocol import GT_INLIER_THRESHOLD, RATIO_THRESHOLD
-from matchers.presets import CANDIDATE_KINDS, PRESETS
+from matchers.presets import CANDIDATE_KINDS, PRESETS, PRUNER_PRESETS
 from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, PrunerMatcher, Pruned, candidate_kind, recorded_kinds
 
 from . import metrics
-from .data import CANDIDATES, candidate_mask, check_candidates, pair_quantities, read_pairs
+from .data import CANDIDATES, candidate_mask, check_candidates, check_side_data, pair_quantities, read_pairs
 
 MODELS = ("lecot", "oanet", "cne")
 """The networks, and the default ``--model`` presets (their recommended configurations)."""
-PRUNER_PRESETS = tuple(name for name, section in PRESETS.items() if section["name"] in MODELS)
-"""The presets ``--model`` takes."""
 
 
 def preset_kind(name: str) -> str:
     """The kind of candidates (``wide``, ``ratio-mutual``, ``nn``) pruner preset ``name`` gives its network."""
-    section = PRESETS[name]
-    return candidate_kind({**matchers.get(section["name"]).default_conf, **section})
+    return candidate_kind(matchers.resolved(name))
 
 
 def pruner(name: str, weights: str | Path | None = None, candidates: str | None = None,
@@ -183,15 +184,19 @@ def unpruned(p: dict, idx: np.ndarray) -> dict:
 
 def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max_corr: int | None = None,
                    rng: np.random.Generator | None = None, decision: str = "residual",
-                   candidates: str = "nn", side=(), estimator: str = "ransac", draws: int = 1) -> list[dict]:
+                   candidates: str | None = None, side=(), estimator: str = "ransac", draws: int = 1) -> list[dict]:
     """Per-pair rows (prec, rec, err_q/err_t with and without RANSAC; ``draws`` > 1: :func:`pose_draws`) of one
     matcher (:func:`pruner`), or of a bare network (one being trained, fed the side cues ``side``), which then
-    decides as matcher ``name`` with ``decision``. The pose with "RANSAC" is ``estimator``'s
+    decides as matcher ``name`` with ``decision``. ``candidates``: the kind the dump's pairs are restricted to, by
+    default a matcher's own (a bare network needs it given). The pose with "RANSAC" is ``estimator``'s
     (:mod:`matchers.estimators`); ``prosac`` samples the kept matches in the matcher's order (:attr:`Pruned.order`;
     their ratio's where the set is too small for the network)."""
     if not isinstance(model, PrunerMatcher):
+        if candidates is None:
+            raise ValueError("evaluate_model: give the candidates a bare network is scored on")
         conf = {**network_conf(name, None), **({"decision": decision} if name == "lecot" else {})}
         model = matchers.get(name).around(model, {**conf, "side": list(side)})
+    candidates = candidates or candidate_kind(model.conf)
     rows = []
     for p in pairs:
         xs_all, ys_all = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
@@ -394,7 +399,8 @@ def headroom_closed(results: list[tuple[str, dict]], estimator: str = "ransac") 
     return {name: (s["mAP5_ransac"] - base["mAP5_ransac"]) / gap for name, s in results if "mAP5_ransac" in s}
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> tuple[argparse.Namespace, dict]:
+    """The command's options and its ``--set`` conf values, refusing bad ones with the option's name."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", nargs="*", default=list(MODELS),
                    help=f"pruner presets ({', '.join(PRUNER_PRESETS)}), LeCoT's with an optional :DECISION "
@@ -442,6 +448,29 @@ def main(argv=None) -> int:
         p.error(str(e))
     if a.draws < 1 or (a.draws > 1 and (a.estimator not in DRAW_METHODS or a.no_ransac)):
         p.error(f"--draws {a.draws}: a whole number >= 1, above 1 only with --estimator {' or '.join(DRAW_METHODS)}")
+    return a, sets
+
+
+def main(argv=None) -> int:
+    a, sets = parse_args(argv)
+    try:
+        results = run_jobs(a, sets)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return USER_ERROR_EXIT
+    pairs = _load_pairs(a.data, a.max_pairs)
+    headroom = headroom_closed(results, a.estimator) if a.oracle else None
+    print(markdown_table(results, len(pairs), a.estimator, headroom))
+    if a.draws > 1:
+        print("\n" + draws_table(results, len(pairs), a.estimator))
+    if a.candidate_recall:
+        print("\n" + recall_table(candidate_recall(pairs), len(pairs)))
+    return 0
+
+
+def run_jobs(a: argparse.Namespace, sets: dict) -> list[tuple[str, dict]]:
+    """(row name, summary) of every model, baseline and the oracle the options ask for, in that order; a model
+    whose weights are absent is left out (said on stderr)."""
     jobs = [(name, a.weights[i] if a.weights else None, sets) for i, name in enumerate(a.model)]
     if not a.no_baselines:
         jobs += [(baseline, None, None) for baseline in BASELINES]
@@ -456,15 +485,7 @@ def main(argv=None) -> int:
             done = list(ex.map(_run_job, jobs, [spec] * len(jobs)))
     else:
         done = [_run_job(j, spec) for j in jobs]
-    results = [r for r in done if r is not None]
-    pairs = _load_pairs(a.data, a.max_pairs)
-    headroom = headroom_closed(results, a.estimator) if a.oracle else None
-    print(markdown_table(results, len(pairs), a.estimator, headroom))
-    if a.draws > 1:
-        print("\n" + draws_table(results, len(pairs), a.estimator))
-    if a.candidate_recall:
-        print("\n" + recall_table(candidate_recall(pairs), len(pairs)))
-    return 0
+    return [r for r in done if r is not None]
 
 
 def _load_pairs(path, max_pairs, candidates: str = "nn"):
@@ -509,22 +530,37 @@ def _run_job(job, spec):
                 else evaluate_baseline(pairs, **BASELINES[name], estimator=estimator, draws=draws))
         name = baseline_label(name, estimator)
     else:
-        model, decision, cut = parse_model_spec(name)
-        try:
-            matcher = pruner(model, weights, candidates, decision, cut, sets)
-        except FileNotFoundError as e:
-            print(f"skipping {name}: {e}", file=sys.stderr)
+        network_rows = _network_rows(name, weights, sets, pairs, data, ransac, candidates, estimator, draws)
+        if network_rows is None:
             return None
-        rows = evaluate_model(matcher, PRESETS[model]["name"], pairs, ransac=ransac,
-                              candidates=candidates or preset_kind(model), estimator=estimator, draws=draws)
-        if candidates == "union":
-            name = f"{name} ∪ {NN_RATIO_MUTUAL}"
-        elif candidates is not None:
-            name = f"{name} on {candidates} candidates"
-        name += sets_label(own_sets(PRESETS[model]["name"], sets))
+        name, rows = network_rows
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
     return label, metrics.summarize(rows)
+
+
+def _network_rows(spec: str, weights, sets: dict | None, pairs: list[dict], data: str, ransac: bool,
+                  candidates: str | None, estimator: str, draws: int) -> tuple[str, list[dict]] | None:
+    """(row name, per-pair rows) of the ``--model`` entry ``spec``; None (said on stderr) if its weights are absent.
+
+    Only PROSAC reads a PROSAC order: under another estimator LeCoT ranks by its decision, so that any weights file
+    (one without a fitted order, the file of other candidates) can be scored."""
+    model, decision, cut = parse_model_spec(spec)
+    network = PRESETS[model]["name"]
+    order = {"prosac_order": "decision"} if network == "lecot" and estimator != "prosac" else {}
+    try:
+        matcher = pruner(model, weights, candidates, decision, cut, {**order, **(sets or {})})
+    except FileNotFoundError as e:
+        print(f"skipping {spec}: {e}", file=sys.stderr)
+        return None
+    check_side_data(data, matcher.side)
+    rows = evaluate_model(matcher, network, pairs, ransac=ransac, candidates=candidates or preset_kind(model),
+                          estimator=estimator, draws=draws)
+    if candidates == "union":
+        spec = f"{spec} ∪ {NN_RATIO_MUTUAL}"
+    elif candidates not in (None, preset_kind(model)):
+        spec = f"{spec} on {candidates} candidates"
+    return spec + sets_label(own_sets(network, sets)), rows
 
 
 if __name__ == "__main__":
