@@ -150,7 +150,8 @@ def score(records: list[dict], order_of, draws: int = 10, estimator: str = "pros
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--model", choices=MODELS, required=True)
+    p.add_argument("--model", choices=MODELS, required=True,
+                   help="the network, on the wide candidates of its recommended preset")
     p.add_argument("--weights", default=None, help="a weights file (default: the bundled wide one)")
     p.add_argument("--fit", type=Path, nargs="*", default=[], help="training dumps the fitted orders are fitted on")
     p.add_argument("--data", type=Path, nargs="+", required=True, help="dumps the orders are scored on")

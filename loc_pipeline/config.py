@@ -37,7 +37,7 @@ DEFAULTS: dict[str, Any] = {
         "db": {"method": "auto", "num_matched": 20, "file": None},
         "loc": {"method": "auto", "num_matched": 50, "file": None},
     },
-    "matcher": dict(PRESETS["NN-ratio"]),
+    "matcher": {"name": "NN-ratio"},
     "match": {"batch_size": 1},
     "executor": dict(executor.DEFAULT_CONF),
     "retrieval": dict(retrieval.DEFAULT_CONF),
@@ -177,13 +177,8 @@ def preset_name(matcher: dict) -> str | None:
 
 def matcher_conf(name: str) -> dict:
     """A copy of the matcher section ``name`` stands for: a preset's (:data:`matchers.presets.PRESETS`), or
-    ``{'name': name}`` for a matcher module (its ``default_conf``)."""
-    if name in PRESETS:
-        return copy.deepcopy(PRESETS[name])
-    if name in matchers.available():
-        return {"name": name}
-    raise ConfigError(f"unknown matcher '{name}'; presets: {', '.join(PRESETS)}; matchers: "
-                      f"{', '.join(matchers.available())}")
+    ``{'name': name}`` for a matcher module (its ``default_conf``) (:func:`matchers.section`)."""
+    return matchers.section(name)
 
 
 def read_file(path: Path) -> dict:

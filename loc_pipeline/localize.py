@@ -90,8 +90,8 @@ def check_weights(matcher: dict) -> None:
 
 def run_label(matcher: dict) -> str:
     """The name a run goes by (its default output folder, its table's title): the preset its matcher section is, else
-    the matcher module's name."""
-    return config_mod.preset_name(matcher) or matcher["name"]
+    the matcher module's name and the section's hash, so that a variant never writes into a preset's folder."""
+    return config_mod.preset_name(matcher) or f"{matcher['name']}-{config_hash(matcher)[:8]}"
 
 
 def feature_tag(conf: dict) -> str:

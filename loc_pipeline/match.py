@@ -28,7 +28,6 @@ from .runtime.threads import cpu_threads
 
 import matchers
 from matchers.base import UserError
-from matchers.presets import PRESETS, preset
 
 from .runtime import executor as executor_mod, faults
 from .formats.h5store import H5Writer
@@ -319,8 +318,8 @@ def _cli() -> None:
     parser.add_argument("--batch_size", type=int, default=1, help="pairs of equal shapes per forward")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    conf = preset(args.matcher) if args.matcher in PRESETS else {"name": args.matcher}
-    main(conf, args.pairs, args.features, args.matches, args.overwrite, batch_size=args.batch_size)
+    main(matchers.section(args.matcher), args.pairs, args.features, args.matches, args.overwrite,
+         batch_size=args.batch_size)
 
 
 if __name__ == "__main__":

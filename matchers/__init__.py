@@ -34,6 +34,30 @@ def get(name: str) -> type[BaseModel]:
     return classes[0]
 
 
+def section(name: str) -> dict:
+    """The matcher section ``name`` stands for: a preset's (:data:`matchers.presets.PRESETS`) or, for a matcher
+    module, ``{'name': name}`` (its ``default_conf``); ConfigError listing both for any other name."""
+    from .presets import PRESETS, preset
+    if name in PRESETS:
+        return preset(name)
+    if name in available():
+        return {"name": name}
+    raise ConfigError(f"unknown matcher '{name}'; presets: {', '.join(PRESETS)}; matchers: {', '.join(available())}")
+
+
+def resolved(name: str) -> dict:
+    """Every key of the matcher section ``name`` stands for: ``{'name': module, **default_conf, **the preset's}``."""
+    keys = section(name)
+    module = keys.pop("name")
+    return {"name": module, **get(module).default_conf, **keys}
+
+
+def build(name: str, **keys) -> BaseModel:
+    """The matcher of preset (or module) ``name`` with ``keys`` over the preset's, in eval mode."""
+    conf = {**section(name), **keys}
+    return get(conf.pop("name"))(conf).eval()
+
+
 def register_with_hloc() -> bool:
     """Make our matchers and presets loadable by hloc: ``match_features.main({'model': {'name': 'lecot'}, ...})``
     runs what ``--matcher lecot`` runs, ``{'name': 'lecot_ratio'}`` the preset lecot-ratio (a preset's name in lower
@@ -74,4 +98,4 @@ def register_with_hloc() -> bool:
     return True
 
 
-__all__ = ["available", "get", "register_with_hloc", "BaseModel", "ConfigError"]
+__all__ = ["available", "build", "get", "register_with_hloc", "resolved", "section", "BaseModel", "ConfigError"]

@@ -49,6 +49,10 @@ up to ratio 0.95, no mutual check) with the side cues its bundled file records, 
 every 1-NN match, no weights."""
 
 
+PRUNER_PRESETS = tuple(name for name, section in PRESETS.items() if section["name"] in ("lecot", "oanet", "cne"))
+"""The presets of the learned pruners, which the evaluator, the trainer and the benchmarks take by name."""
+
+
 def preset(name: str) -> dict:
     """A copy of preset ``name``'s matcher section (``{'name': module, **keys}``); KeyError for an unknown name."""
     return copy.deepcopy(PRESETS[name])

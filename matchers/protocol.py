@@ -4,7 +4,7 @@ Every module that applies one of these rules imports it from here, so a changed 
 """
 
 RATIO_THRESHOLD = 0.8
-"""Lowe's ratio d1 / d2 that hloc's NN-ratio matcher and the pruners' default candidates keep (<=)."""
+"""Lowe's ratio d1 / d2 that hloc's NN-ratio matcher and the ``*-ratio`` presets' candidates keep (<=)."""
 
 WIDE_RATIO_THRESHOLD = 0.95
 """The loose ratio of the wide candidates: every 1-NN match up to it (no mutual check) goes to the network, which

@@ -85,9 +85,12 @@ def bundled_weights(name: str, candidates: str = "wide") -> Path:
 
 
 def fitting_preset(name: str, kind: str) -> str:
-    """The preset of network ``name`` whose candidates are of ``kind``."""
-    return next(p for p, section in PRESETS.items()
-                if section["name"] == name and candidate_kind({**PRUNER_CONF, **section}) == kind)
+    """The preset of network ``name`` whose candidates are of ``kind`` (every network has one of each kind)."""
+    found = [p for p, section in PRESETS.items()
+             if section["name"] == name and candidate_kind({**PRUNER_CONF, **section}) == kind]
+    if not found:
+        raise ValueError(f"no preset of {name} has the {kind} candidates")
+    return found[0]
 
 
 def _rule_text(rule: dict) -> str:
@@ -111,16 +114,22 @@ def no_bundled_weights(name: str, conf: dict) -> CandidatesMismatchError:
 
 def recorded_kinds(path: Path | None) -> list[str]:
     """The kinds of candidates weights file ``path`` records that it is for (``meta.candidates``, one kind or a
-    list); empty for a file that records none (the authors' files)."""
+    list); empty for a file that records none (a checkpoint of another tool). A kind this version does not know is
+    an error, not a file to take unchecked."""
     recorded = read_meta(path).get("candidates") if path is not None and path.exists() else None
     kinds = [recorded] if isinstance(recorded, str) else list(recorded or [])
-    return [k for k in kinds if k in CANDIDATE_KINDS]
+    unknown = [k for k in kinds if k not in CANDIDATE_KINDS]
+    if unknown:
+        raise CandidatesMismatchError(f"{path}: meta.candidates names {', '.join(map(repr, unknown))}, not one of "
+                                      f"{', '.join(CANDIDATE_KINDS)}")
+    return kinds
 
 
-def check_candidates(name: str, conf: dict, path: Path | None) -> None:
-    """Refuse a conf whose candidate rule is none of those weights file ``path`` is for (:func:`recorded_kinds`),
-    naming the preset that fits the file; a file that records none is taken as it is."""
-    kinds = recorded_kinds(path)
+def check_weights_candidates(name: str, conf: dict, path: Path | None) -> None:
+    """Refuse a conf whose candidate rule is none of those its weights are for: what weights file ``path`` records
+    (:func:`recorded_kinds`), or for an official name what the authors trained on (:data:`OFFICIAL_KINDS`); the
+    message names the preset that fits. A file that records none is taken as it is."""
+    kinds = OFFICIAL_KINDS.get(name, {}).get(conf["weights"]) or recorded_kinds(path)
     if kinds and candidate_kind(conf) not in kinds:
         preset = fitting_preset(name, kinds[0])
         raise CandidatesMismatchError(
@@ -135,6 +144,10 @@ OFFICIAL_WEIGHTS = {
 }
 """The ``weights`` names of each network that load the authors' released files
 (:data:`matchers.weights_download.OFFICIAL`), downloaded into the user cache on first use and verified."""
+
+OFFICIAL_KINDS = {"lecot": {"official": ["nn"]}}
+"""The candidates an official file was trained on, where they are one of the kinds: LeCoT's YFCC model saw every 1-NN
+match (the ``lecot-paper`` preset). NG-RANSAC's networks saw 1-NN matches under their own ratio cut."""
 
 
 def resolve_weights(name: str, conf: dict) -> Path | None:
@@ -258,7 +271,7 @@ class PrunerMatcher(BaseModel):
                 f"{self.weights_name}: no weights at {path}; set '{self.weights_name}.weights' to a checkpoint "
                 "(bundled, an official model_best.pth, or one from matchers.training.train) — or to 'random' "
                 "to run untrained on purpose")
-        check_candidates(self.weights_name, conf, path)
+        check_weights_candidates(self.weights_name, conf, path)
         self.side = self.resolve_side(conf, path)
         if needs_geometry(self.side):
             self.required_inputs += ["scales0", "scales1", "oris0", "oris1"]

@@ -87,7 +87,7 @@ MATCHER = {"sift_nn-ratio.yaml": "NN-ratio", "sift_nn-mutual.yaml": "NN-mutual",
 
 
 @pytest.mark.parametrize("name", sorted(MATCHER))
-def test_aachen_configs_resolve_as_before(name):
+def test_aachen_configs_resolve_to_their_preset(name):
     preset = MATCHER[name]
     conf = config.load(AACHEN / name)
     assert conf == config.validate({**BASE, "matcher": RESOLVED[preset][0]})

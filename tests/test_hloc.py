@@ -195,7 +195,7 @@ def test_hloc_match_features_writes_the_matches_of_the_cli_preset(preset, town_f
     assert {k: v for k, v in made_by.items() if k in conf} == conf
 
 
-def test_hloc_sees_the_presets_as_the_default_conf_of_their_module(hloc_matches):
+def test_hloc_lecot_ratio_runs_the_variant(hloc_matches):
     """The lecot-ratio file differs from lecot's: hloc's ``lecot_ratio`` really runs the variant."""
     with h5py.File(hloc_matches["lecot"], "r") as a, h5py.File(hloc_matches["lecot-ratio"], "r") as b:
         differ = [k for k in a for k1 in a[k]

@@ -294,7 +294,8 @@ def test_matches_of_other_weights_are_never_reused(tmp_path):
     shutil.copy(bundled_weights("cne", "nn"), ckpt)
     assert matcher_tag(conf) != before and matcher_identity(conf) != ident
     assert matcher_tag({"name": "nearest_neighbor", "ratio_threshold": 0.8}) == matcher_tag(
-        {"name": "nearest_neighbor", "ratio_threshold": 0.8})
+        {"name": "nearest_neighbor", "ratio_threshold": 0.8, "distance_threshold": None, "do_mutual_check": True}), \
+        "a tag is of the conf with its defaults filled in"
     assert "weights_sha256" not in matcher_identity({"name": "cne", "weights": "random"})
     assert matcher_tag({"name": "lecot"}) == matcher_tag({"name": "lecot", "decision": "residual_or_logit"})
     assert matcher_tag({"name": "lecot"}) != matcher_tag({"name": "lecot", "decision": "residual"})
@@ -368,17 +369,34 @@ def test_side_cues_the_weights_do_not_have_are_refused_naming_the_preset():
         matchers.get("oanet")({"side": ["ratio"]})
 
 
-@pytest.mark.parametrize("name", PRUNERS)
-def test_the_default_conf_is_the_preset_of_the_same_name(name):
-    """A name means one thing: the registry's default_conf, the preset, a config file's ``name: NAME`` and the
-    matcher built without a conf all run the same keys and weights."""
-    from loc_pipeline import config
-    assert config.load(matcher=name)["matcher"] == {"name": name, **matchers.get(name).default_conf}
-    assert config.validate({"matcher": {"name": name}})["matcher"] == config.load(matcher=name)["matcher"]
-    assert matchers.get(name)({}).conf == matchers.get(name).default_conf
-    assert PRESETS[name] == {"name": name}
-
-
 def test_random_weights_with_a_fitted_order_are_refused():
     with pytest.raises(ConfigError, match="prosac_order 'fitted'.*random"):
         matchers.get("lecot")({"weights": "random"})
+
+
+def test_official_lecot_weights_are_for_every_1nn_match():
+    """The authors' LeCoT model saw every 1-NN match: the lecot-paper preset, not the wide candidates."""
+    from matchers.pruner import CandidatesMismatchError, check_weights_candidates
+    paper = {k: v for k, v in PRESETS["lecot-paper"].items() if k != "name"}
+    check_weights_candidates("lecot", {**matchers.get("lecot").default_conf, **paper, "weights": "official"}, None)
+    with pytest.raises(CandidatesMismatchError, match="--matcher lecot-paper"):
+        check_weights_candidates("lecot", {**matchers.get("lecot").default_conf, "weights": "official"}, None)
+
+
+def test_a_training_checkpoint_records_its_candidates_in_its_args(tmp_path):
+    """A checkpoint of the trainer holds its candidates in ``args``: a conf of other candidates is refused."""
+    import shutil
+
+    from matchers.pruner import CandidatesMismatchError, bundled_weights, recorded_kinds
+    state = torch.load(bundled_weights("oanet", "nn"), weights_only=True)["state_dict"]
+    ckpt = tmp_path / "model_best.pth"
+    torch.save({"state_dict": state, "args": {"candidates": "nn", "side": []}, "iteration": 1}, ckpt)
+    assert recorded_kinds(ckpt) == ["nn"]
+    with pytest.raises(CandidatesMismatchError, match="--matcher oanet-paper"):
+        matchers.get("oanet")({"weights": str(ckpt)})
+    torch.save({"state_dict": state, "meta": {"candidates": "every-match"}}, ckpt)
+    with pytest.raises(CandidatesMismatchError, match="'every-match'"):
+        recorded_kinds(ckpt)
+    shutil.copy(bundled_weights("oanet", "nn"), ckpt)
+    paper = {k: v for k, v in PRESETS["oanet-paper"].items() if k != "name"}
+    assert matchers.get("oanet")({**paper, "weights": str(ckpt)}).weights_path == str(ckpt)

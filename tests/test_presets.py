@@ -132,3 +132,33 @@ def test_an_unknown_name_is_refused_listing_presets_and_matchers():
 
 def test_every_registered_matcher_is_a_preset():
     assert {section["name"] for section in PRESETS.values()} == set(matchers.available())
+
+
+def test_setting_only_the_matcher_name_gives_that_matchers_preset():
+    """``--set matcher.name=lecot`` on the default config is the lecot preset, not NN-ratio's keys under LeCoT."""
+    assert config.load(None, ["matcher.name=lecot"])["matcher"] == RESOLVED["lecot"][0]
+    assert config.load(None, ["matcher.ratio_threshold=0.9"])["matcher"] == {**RESOLVED["NN-ratio"][0],
+                                                                            "ratio_threshold": 0.9}
+
+
+def test_a_run_of_a_variant_has_a_folder_of_its_own():
+    """A preset's run is named by the preset; a section equal to no preset by its module and hash, never by a
+    preset whose folder it would overwrite."""
+    from loc_pipeline.localize import run_label
+    assert run_label(config.load(matcher="lecot-ratio")["matcher"]) == "lecot-ratio"
+    variant = config.load(None, ["matcher.logit_threshold=1"], matcher="lecot-ratio")["matcher"]
+    label = run_label(variant)
+    assert label.startswith("lecot-") and label not in PRESETS
+    assert label != run_label(config.load(None, ["matcher.logit_threshold=2"], matcher="lecot-ratio")["matcher"])
+
+
+@pytest.mark.parametrize("preset,candidates,side,decision", [
+    ("lecot", "wide", ["ratio", "mutual", "scale", "orientation"], "residual_or_logit"),
+    ("lecot-ratio", "ratio-mutual", [], "residual_or_logit"), ("lecot-paper", "nn", [], "residual"),
+    ("oanet", "wide", ["ratio", "mutual", "scale", "orientation"], None), ("cne-paper", "nn", [], None)])
+def test_training_a_preset_takes_its_candidates_cues_and_decision(preset, candidates, side, decision):
+    from matchers.training.train import parse_args
+    a = parse_args(["--model", preset, "--train", "x.h5", "--iters", "1"])
+    assert (a.model, a.candidates, a.side, a.decision) == (PRESETS[preset]["name"], candidates, side, decision)
+    a = parse_args(["--model", preset, "--train", "x.h5", "--iters", "1", "--candidates", "nn", "--side"])
+    assert (a.candidates, a.side) == ("nn", [])

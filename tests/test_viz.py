@@ -284,3 +284,23 @@ def test_lecot_stages_final_mask_is_the_matchers_decision(conf, n_true):
         assert stages["masks"][0].sum() == 300
     if conf is WIDE_PRESET and not small:
         assert "wide candidates (ratio ≤ 0.95)" in stages["captions"][0] and "then prosac" in stages["captions"][-1]
+
+
+@pytest.mark.parametrize("preset", ["lecot", "lecot-ratio", "oanet", "NN-ratio"])
+def test_localize_args_run_a_pruner_untrained_when_its_file_is_missing(preset, tmp_path, monkeypatch):
+    """Without the bundled file the notebooks' runs go on untrained, with a warning, and the CLI accepts the
+    arguments: LeCoT's fitted order (in the file) gives way to its decision's."""
+    import warnings
+
+    import matchers
+    import matchers.pruner
+    from loc_pipeline.localize import build_parser, check_weights
+    monkeypatch.setattr(matchers.pruner, "WEIGHTS_DIR", tmp_path / "none")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        argv = viz.localize_args(preset, tmp_path / "town", tmp_path / "out")
+    untrained = matchers.section(preset)["name"] in matchers.pruner.BUNDLED
+    assert ("matcher.weights=random" in argv) == untrained == bool(caught)
+    args = build_parser().parse_args(argv)
+    conf = config.load(None, args.overrides, args.matcher)
+    check_weights(conf["matcher"])

@@ -19,6 +19,7 @@ import matchers
 from matchers import weights_download as wd
 from matchers.base import UserError
 from matchers.nets import LeCoTNet
+from matchers.presets import PRESETS
 from matchers.pruner import MissingWeightsError, bundled_weights, resolve_weights
 
 SHARED_NGRANSAC = Path(__file__).resolve().parents[1].parent / "shared" / "weights" / "ngransac"
@@ -90,15 +91,17 @@ def test_blob_sha1_is_git_hash_object(tmp_path):
 
 
 def test_official_lecot_downloads_once_into_the_cache_and_loads(server, tmp_path, monkeypatch):
-    data = bundled_weights("lecot").read_bytes()
+    """Served: a LeCoT file without side channels, as the authors' (trained on every 1-NN match: lecot-paper)."""
+    data = bundled_weights("lecot", "nn").read_bytes()
     serve_as(monkeypatch, server, "lecot/yfcc", data)
     path = resolve_weights("lecot", {"weights": "official"})
     assert path == tmp_path / "cache" / "weights" / "lecot" / "yfcc" / "model_best.pth"
     assert path.read_bytes() == data and len(server.log) == 1
     assert cache_files(tmp_path) == ["weights/lecot/yfcc/model_best.pth"]
-    model = matchers.get("lecot")({"weights": "official"})
+    paper = {k: v for k, v in PRESETS["lecot-paper"].items() if k != "name"}
+    model = matchers.get("lecot")({**paper, "weights": "official"})
     assert len(server.log) == 1 and model.weights_path == str(path)
-    bundled = LeCoTNet.load_official(bundled_weights("lecot"))
+    bundled = LeCoTNet.load_official(bundled_weights("lecot", "nn"))
     for key, value in bundled.state_dict().items():
         assert torch.equal(model.net.state_dict()[key], value), key
 

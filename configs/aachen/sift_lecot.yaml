@@ -3,4 +3,4 @@
 # python -m loc_pipeline.localize --config configs/aachen/sift_lecot.yaml --pairs-loc datasets/aachen/pairs-query-netvlad50.txt
 extends: base.yaml
 matcher:
-  name: lecot               # any key of the preset may follow, e.g. weights: path/to/model_best.pth
+  name: lecot               # any key of the preset may follow, e.g. logit_threshold: 1.0

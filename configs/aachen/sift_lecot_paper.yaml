@@ -4,3 +4,4 @@
 extends: base.yaml
 matcher:
   name: lecot-paper
+  # weights: official      # the authors' YFCC model (downloaded once and verified) instead of lecot_ratio.pth

@@ -36,7 +36,6 @@ import matchers
 from matchers.base import DeviceError, check_device
 from matchers.candidates import nearest_neighbors
 from matchers.protocol import RANSAC_THRESHOLD
-from matchers.presets import PRESETS
 from matchers.pruner import ransac_filter
 
 from .. import match as match_stage
@@ -166,8 +165,7 @@ def matcher_inputs(pairs: list[dict], device: torch.device) -> dict:
 
 def build(name: str, device: torch.device):
     """The matcher of preset ``name`` on ``device``."""
-    section = dict(PRESETS[name])
-    return matchers.get(section.pop("name"))(section).eval().to(device)
+    return matchers.build(name).to(device)
 
 
 def batch_for(n: int, quick: bool) -> int:
@@ -307,7 +305,7 @@ def bench_match_stage(names, work: Path, quick: bool, keypoints: int, batch_size
     pairs_path = write_pairs(work / "pairs.txt", pairs)
     rows = []
     for name in names:
-        conf = dict(PRESETS[name])
+        conf = matchers.section(name)
         best = {}
         for _ in range(repeats):
             for b in (1, batch_size):

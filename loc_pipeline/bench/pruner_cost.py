@@ -30,15 +30,13 @@ import torch
 
 import matchers
 import matchers.pruner as pruner_mod
-from matchers.presets import PRESETS
+from matchers.presets import PRUNER_PRESETS
 
 from .kernels import Instrumented, gemm_rate
 from .machine import machine
 from .peer import DEFAULT_IMAGES
 from .tables import machine_line, markdown_table
 
-PRUNER_PRESETS = [name for name, section in PRESETS.items() if section["name"] in pruner_mod.BUNDLED]
-"""The presets ``--matchers`` takes, all of them by default."""
 STEPS = ("nearest_neighbors", "given", "normalize", "quantities", "network", "decide", "other")
 
 
@@ -85,8 +83,7 @@ def pair_data(features: Path, images: Path, num_pairs: int) -> list[dict]:
 
 def measure_one(name: str, data: list[dict], repeats: int, floor_rate: float) -> dict:
     """Time per pair and per step of pruner preset ``name`` over the pairs ``data``."""
-    section = dict(PRESETS[name])
-    model = matchers.get(section.pop("name"))(section).eval()
+    model = matchers.build(name)
     counts = [int(model.given(pruner_mod.nearest_neighbors(d["descriptors0"], d["descriptors1"])).sum())
               for d in data]
     instrumented = Instrumented(torch.device("cpu"))
@@ -134,7 +131,7 @@ def parse_args(argv):
     parser.add_argument("--images", type=Path, default=DEFAULT_IMAGES,
                         help="a Strecha scene's images/ (default ../shared/data/strecha/fountain-P11/images)")
     parser.add_argument("--keypoints", type=int, nargs="+", default=[1024, 4096])
-    parser.add_argument("--matchers", nargs="+", default=PRUNER_PRESETS, choices=PRUNER_PRESETS, metavar="PRESET",
+    parser.add_argument("--matchers", nargs="+", default=list(PRUNER_PRESETS), choices=PRUNER_PRESETS, metavar="PRESET",
                         help="pruner presets (default: " + " ".join(PRUNER_PRESETS) + ")")
     parser.add_argument("--pairs", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=2)

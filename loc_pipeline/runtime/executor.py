@@ -22,6 +22,7 @@ import os
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
+from .cli import configure_process
 from .progress import tqdm
 
 from matchers.base import UserError
@@ -170,7 +171,10 @@ def map_chunks(chunk_fn: Callable, todo: Sequence, chunk_size: int, writer: H5Wr
 
 
 def run_chunk(chunk_fn: Callable, writer_args: dict, key: str, items: list, threads: int, kwargs: dict):
-    """The body of every Ray task: threads set, a part writer for this chunk, ``chunk_fn`` run, parts flushed."""
+    """The body of every Ray task: the process set up as a command's (:func:`~loc_pipeline.runtime.cli.configure_process`; a worker that has
+    already loaded torch keeps its OpenMP policy), threads set, a part writer for this chunk, ``chunk_fn`` run, parts
+    flushed."""
+    configure_process()
     _set_threads(threads)
     writer = H5Writer(Path(writer_args["path"]), writer_args["config"], writer_args["what"], part_prefix=f"ray-{key}")
     try:

@@ -131,7 +131,7 @@ def load_run(path: Path, image_dir: Path | None = None, data_dir: Path | None = 
             image_dir=img if img is not None and img.exists() else None,
             queries=_split_queries(field_of("queries", name), data_dir, run_dir), warning=field_of("warning", name)))
     thresholds = [tuple(t) for t in manifest.get("evaluation", {}).get("thresholds", [])]
-    matcher = manifest.get("config", {}).get("matcher", {}).get("name", run_dir.name)
+    matcher = manifest.get("matcher_preset") or manifest.get("config", {}).get("matcher", {}).get("name", run_dir.name)
     return Run(path=run_dir, manifest=manifest, label=matcher, splits=splits, thresholds=thresholds)
 
 

@@ -78,7 +78,7 @@ def read_checkpoint(
 
 def read_meta(path: str | os.PathLike) -> dict:
     """The ``meta`` dict a weights file records (an exported file's, or a training checkpoint's ``side`` and
-    ``candidates``); empty for a file that records none."""
+    ``candidates``, at its top level or in its ``args``); empty for a file that records none."""
     try:
         with torch.serialization.safe_globals(_safe_numpy_globals()):
             obj = torch.load(str(path), map_location="cpu", weights_only=True)
@@ -87,9 +87,10 @@ def read_meta(path: str | os.PathLike) -> dict:
     if not isinstance(obj, Mapping):
         return {}
     meta = dict(obj.get("meta") or {})
+    args = obj.get("args") if isinstance(obj.get("args"), Mapping) else {}
     for key in ("side", "candidates"):
-        if key in obj and key not in meta:
-            meta[key] = obj[key]
+        if key not in meta and obj.get(key, args.get(key)) is not None:
+            meta[key] = obj.get(key, args.get(key))
     return meta
 
 

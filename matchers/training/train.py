@@ -257,10 +257,11 @@ def build_state(a, net, device: torch.device, min_corr: int) -> State:
 
 
 def check_resume_args(a, stored: dict, min_corr: int, default_min_corr: int) -> None:
-    """Refuse ``--resume`` when the checkpoint was trained with another model, candidates or ``--min-corr``.
+    """Refuse ``--resume`` when the checkpoint was trained with another network, candidates, ``--min-corr`` or side
+    cues, or selected under another LeCoT decision (its preset's).
 
-    A checkpoint that predates a recorded value holds that argument's default (``nn``; twice the minimum).
-    """
+    A checkpoint that predates a recorded value holds what the trainer then did by default (``nn``, twice the
+    minimum, no cues; the residual rule on ``nn``, residual_or_logit otherwise)."""
     given = {"model": a.model, "candidates": a.candidates, "min_corr": min_corr, "side": list(a.side)}
     defaults = {"model": a.model, "candidates": "nn", "min_corr": default_min_corr, "side": []}
     for key in RESUME_MUST_MATCH:
@@ -271,6 +272,13 @@ def check_resume_args(a, stored: dict, min_corr: int, default_min_corr: int) -> 
             raise SystemExit(f"--resume {a.resume}: the checkpoint was trained with {flag} {_shown(was)}, this "
                              f"command gives {flag} {_shown(given[key])}; resume with {flag} {_shown(was)}, or start a new run "
                              f"(--init to start from its weights)")
+    if a.model == "lecot":
+        kind = stored.get("candidates", "nn")
+        was = stored.get("decision") or ("residual" if kind == "nn" else "residual_or_logit")
+        if was != a.decision:
+            raise SystemExit(f"--resume {a.resume}: the checkpoint was selected under LeCoT's decision {was}, the "
+                             f"preset {a.preset} decides by {a.decision}; resume with a preset that decides by {was}, "
+                             "or start a new run (--init to start from its weights)")
 
 
 def _shown(value) -> str:
@@ -424,7 +432,8 @@ def parse_args(argv=None):
     p.add_argument("--side", nargs="*", default=None, choices=list(CUES), metavar="CUE",
                    help=f"side cues fed as extra input channels ({', '.join(CUES)}; matchers.side), recorded in "
                         "the checkpoint; --init from weights without them widens the input with zero weights; "
-                        "default: those of the preset's bundled weights (none with --side alone)")
+                        "default: those the bundled weights of the network for these candidates record (none "
+                        "with --side alone)")
     p.add_argument("--min-corr", type=int, default=None,
                    help="drop training pairs with fewer correspondences (default: the network's minimum, x2)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -477,9 +486,9 @@ def protocol_of(a) -> None:
     if a.candidates is None:
         a.candidates = preset_kind(a.preset)
     if a.side is None:
-        a.side = list(read_meta(bundled_weights(a.model, a.candidates)).get("side") or [])
-    conf = {**matchers.get(a.model).default_conf, **section}
-    a.decision = conf["decision"] if a.model == "lecot" else None
+        bundled = bundled_weights(a.model, a.candidates)
+        a.side = list(read_meta(bundled).get("side") or []) if bundled.exists() else []
+    a.decision = matchers.resolved(a.preset)["decision"] if a.model == "lecot" else None
 
 
 def train(a) -> dict:
