@@ -3,6 +3,7 @@ rendered: no console errors, the 3D plot's canvas, a non-blank plot, the accurac
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 from pathlib import Path
@@ -30,11 +31,18 @@ def run_dir(town_run):
     return town_run
 
 
+REQUIRE_BROWSER = "LOC_PIPELINE_REQUIRE_BROWSER"
+"""Set (CI sets it, .ci/run): a missing chromium fails the browser checks instead of skipping them."""
+
+
 @pytest.fixture(scope="module")
 def browser():
     binary = chromium_path()
     if binary is None:
-        pytest.skip("test_report browser checks: chromium not installed (apt-get install chromium)")
+        message = "test_report browser checks: chromium not installed (apt-get install chromium)"
+        if os.environ.get(REQUIRE_BROWSER):
+            pytest.fail(f"{message}; {REQUIRE_BROWSER} is set")
+        pytest.skip(message)
     tools = DevTools(binary)
     yield tools
     tools.close()
