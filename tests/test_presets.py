@@ -162,3 +162,12 @@ def test_training_a_preset_takes_its_candidates_cues_and_decision(preset, candid
     assert (a.model, a.candidates, a.side, a.decision) == (PRESETS[preset]["name"], candidates, side, decision)
     a = parse_args(["--model", preset, "--train", "x.h5", "--iters", "1", "--candidates", "nn", "--side"])
     assert (a.candidates, a.side) == ("nn", [])
+
+
+def test_bundled_weights_record_no_machine_paths():
+    """A weights file's metadata names its training data by file name, never by a folder of the machine that made
+    it."""
+    import json
+    for path in sorted(WEIGHTS_DIR.glob("*.pth")):
+        text = json.dumps(read_meta(path))
+        assert not any(mark in text for mark in ('"/', "/tmp", "/work", "/home", "runs/")), (path.name, text)
