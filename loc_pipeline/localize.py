@@ -192,6 +192,9 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
                  log=str(localization.log_path(results)))
     entry["config_hashes"] = {key: h5_config_hash(Path(entry[key]))
                               for key in ("features", "matches_db", "matches_loc")}
+    shares = {key: match.network_share(Path(entry[key])) for key in ("matches_db", "matches_loc")}
+    if any(shares.values()):
+        entry["network_share"] = shares
     return entry
 
 

@@ -1,7 +1,8 @@
 """Stage 3: run a registered matcher over a pairs file into hloc's matches.h5 layout.
 
 Key ``names_to_pair(name0, name1)`` (``/`` separator, nested groups); ``matches0`` (N0,) int32 with -1 for
-unmatched and ``matching_scores0`` (N0,) float32. Readers also accept hloc's legacy ``_`` keys. Resumes by
+unmatched and ``matching_scores0`` (N0,) float32; a pruner's ``matches0`` has the attribute ``network``, whether the
+pair went through the network (:func:`network_share`). Readers also accept hloc's legacy ``_`` keys. Resumes by
 skipping pairs already stored (in either order). The next pairs' features are read and the last ones' matches
 written in background threads while the matcher runs (``thread_settings``). ``batch_size > 1`` stacks pairs of
 equal input shapes into one forward; the stored matches are the same as one pair at a time.
@@ -238,9 +239,10 @@ def _match_pipelined(model, batches: list[list[tuple[str, str]]], cache: Feature
                                                     else (None, None))) for a, b in batch]
         return {k: (v.to(device) if not k.startswith("image") else v) for k, v in collate(items).items()}
 
-    def store(batch, m0, s0):
+    def store(batch, m0, s0, network):
         for i, (a, b) in enumerate(batch):
-            writer.add(names_to_pair(a, b), {"matches0": m0[i], "matching_scores0": s0[i]})
+            attrs = {"matches0": {"network": bool(network[i])}} if network is not None else None
+            writer.add(names_to_pair(a, b), {"matches0": m0[i], "matching_scores0": s0[i]}, attrs)
             faults.checkpoint("match", writer.added)
         return int((m0 > -1).sum())
 
@@ -259,15 +261,29 @@ def _match_pipelined(model, batches: list[list[tuple[str, str]]], cache: Feature
                 pred = model(data)
             m0 = pred["matches0"].cpu().numpy().astype(np.int32)
             s0 = pred["matching_scores0"].cpu().numpy().astype(np.float32)
+            network = pred["network"].cpu().numpy() if "network" in pred else None
             if written is not None:
                 n_matches += written.result()
-            written = writing.submit(store, batch, m0, s0)
+            written = writing.submit(store, batch, m0, s0, network)
             bar.update(len(batch))
             if estimate:
                 estimate.tick(len(batch))
         if written is not None:
             n_matches += written.result()
     return n_matches
+
+
+def network_share(matches_path: Path) -> dict | None:
+    """How many of a matches file's pairs went through a pruner's network (``{"pairs", "network", "share"}``),
+    from each pair's ``network`` attribute; None for a file of a matcher without a network."""
+    flags = []
+    with open_h5(Path(matches_path)) as f:
+        f.visititems(lambda name, obj: flags.append(bool(obj.attrs["network"]))
+                     if isinstance(obj, h5py.Dataset) and name.endswith("matches0") and "network" in obj.attrs
+                     else None)
+    if not flags:
+        return None
+    return {"pairs": len(flags), "network": sum(flags), "share": round(sum(flags) / len(flags), 4)}
 
 
 _MODELS: dict[str, torch.nn.Module] = {}

@@ -14,8 +14,8 @@ import types
 
 from .base import BaseModel, ConfigError
 
-_NOT_MATCHERS = {"base", "candidates", "estimators", "nets", "presets", "protocol", "pruner", "side", "training",
-                 "weights", "weights_download"}
+_NOT_MATCHERS = {"base", "candidates", "cascade", "estimators", "nets", "presets", "protocol", "pruner", "side",
+                 "training", "weights", "weights_download"}
 
 
 def available() -> list[str]:

@@ -30,6 +30,7 @@ import torch
 
 from .base import BaseModel, ConfigError, UserError
 from .candidates import Candidates, candidate_mask, nearest_neighbors
+from .cascade import cap_candidates, inlier_counts, nn_ratio_matches
 from .estimators import ransac_filter
 from .nets.geometry import normalize_keypoints, pseudo_intrinsics
 from .nets._checkpoint import read_meta
@@ -54,12 +55,18 @@ PRUNER_CONF = {
     "min_matches": 0,
     "amp": False,
     "side": None,
+    "cascade_inliers": None,
+    "max_candidates": None,
 }
 """The keys every pruner's ``default_conf`` starts from: the wide candidates, then PROSAC in the network's order.
 ``side``: the side cues fed to the network (``matchers.side``), e.g. ``[ratio, mutual]``; null takes those the
 weights file records (``meta.side``), none for a file that records none. ``min_matches``: a pair that keeps fewer
 matches (after the post-step) keeps none, as COLMAP's two-view verification drops a pair under its
-``min_num_inliers`` (15); 0 by default, since that floor left queries without a pose (``docs/results.md``)."""
+``min_num_inliers`` (15); 0 by default, since that floor left queries without a pose (``docs/results.md``).
+``cascade_inliers``: T, or null for no cascade: a pair where the post-step's estimator (OpenCV's RANSAC without a
+post-step) finds at least T inliers among NN-ratio's matches keeps exactly NN-ratio's matches, and only the other
+pairs reach the network (:mod:`matchers.cascade`). ``max_candidates``: K, or null: the network is given at most the K
+candidates of a pair with the lowest ratios."""
 
 BUNDLED = {
     "lecot": {"wide": "lecot.pth", "ratio-mutual": "lecot_ratio.pth", "nn": "lecot_ratio.pth"},
@@ -265,6 +272,10 @@ class PrunerMatcher(BaseModel):
         floor = conf["min_matches"]
         if isinstance(floor, bool) or not isinstance(floor, int) or floor < 0:
             raise ConfigError(f"{self.weights_name}.min_matches must be a whole number >= 0, got {floor!r}")
+        for key in ("cascade_inliers", "max_candidates"):
+            value = conf[key]
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ConfigError(f"{self.weights_name}.{key} must be null or a whole number >= 1, got {value!r}")
         path = resolve_weights(self.weights_name, conf)
         if path is not None and not path.exists():
             raise MissingWeightsError(
@@ -317,8 +328,21 @@ class PrunerMatcher(BaseModel):
         return confidence
 
     def given(self, candidates: Candidates) -> torch.Tensor:
-        """Which candidates (B, N0) this pruner is given: hloc's rule under its ratio threshold and mutual check."""
-        return candidate_mask(candidates, self.conf["ratio_threshold"], None, self.conf["do_mutual_check"])
+        """Which candidates (B, N0) this pruner is given: hloc's rule under its ratio threshold and mutual check, at
+        most ``max_candidates`` of them (the lowest ratios)."""
+        keep = candidate_mask(candidates, self.conf["ratio_threshold"], None, self.conf["do_mutual_check"])
+        return cap_candidates(keep, candidates.ratio0, self.conf["max_candidates"])
+
+    def settled(self, candidates: Candidates, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+        """Which pairs (B,) the cascade settles with NN-ratio's matches: at least ``cascade_inliers`` inliers of the
+        post-step's estimator among them; none without a cascade."""
+        threshold = self.conf["cascade_inliers"]
+        if threshold is None:
+            return torch.zeros(candidates.matches0.shape[0], dtype=torch.bool, device=candidates.matches0.device)
+        matches0, _ = nn_ratio_matches(candidates)
+        counts = inlier_counts(matches0, candidates.ratio0, x0, x1, self.conf["ransac"] or "opencv",
+                               self.conf["ransac_threshold"])
+        return torch.tensor([c >= threshold for c in counts], device=candidates.matches0.device)
 
     @torch.no_grad()
     def prune(self, xs: torch.Tensor, quantities: dict[str, torch.Tensor] | None = None) -> Pruned:
@@ -383,7 +407,13 @@ class PrunerMatcher(BaseModel):
         x0, norm = normalized_coordinates(data, "0")
         x1, _ = normalized_coordinates(data, "1")
         result["normalization"] = norm
+        settled = self.settled(cands, x0, x1)
+        if settled.any():
+            nn_matches0, nn_scores0 = nn_ratio_matches(cands)
+            matches0[settled], scores0[settled] = nn_matches0[settled], nn_scores0[settled]
+            keep = keep & ~settled[:, None]
         counts = keep.sum(1)
+        result["network"] = (counts >= self.net.min_points) & ~settled
         small = self.enough((counts < self.net.min_points)[:, None] & keep)
         if self.conf["small_input"] == "nn":
             matches0[small] = cands.matches0[small]

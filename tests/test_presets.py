@@ -20,7 +20,7 @@ from matchers.presets import PRESETS, hloc_name
 from matchers.pruner import BUNDLED, WEIGHTS_DIR, resolve_weights
 
 _PRUNER = {"weights": "bundled", "small_input": "nn", "ransac_threshold": 0.001, "min_matches": 0, "amp": False,
-           "side": None}
+           "side": None, "cascade_inliers": None, "max_candidates": None}
 _WIDE = {**_PRUNER, "ratio_threshold": 0.95, "do_mutual_check": False, "ransac": "prosac"}
 _RATIO = {**_PRUNER, "ratio_threshold": 0.8, "do_mutual_check": True, "ransac": None}
 _PAPER = {**_PRUNER, "ratio_threshold": None, "do_mutual_check": False, "small_input": "none", "ransac": None}
