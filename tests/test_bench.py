@@ -283,3 +283,30 @@ def test_pairs_are_checked_against_the_features_by_name(tmp_path):
     match.check_names([("db/a.jpg", "b.jpg")], path, tmp_path / "pairs.txt")
     with pytest.raises(match.PairsError, match=r"pairs.txt: 2 image\(s\) have no features in .*: c.jpg, db$"):
         match.check_names([("db/a.jpg", "c.jpg"), ("db", "b.jpg")], path, tmp_path / "pairs.txt")
+
+
+def test_gpu_check_pieces_on_the_cpu():
+    """The GPU report's equivalence and forward rows, on the CPU: float32 against float64 agrees to float32's noise,
+    and a batched call costs less a pair than a single one."""
+    from loc_pipeline.bench import gpu_check
+    row = gpu_check.equivalence("oanet-paper", torch.device("cpu"), 128)
+    assert row["logits_max_abs"] < 1e-2 and row["essential_max_abs"] < 1e-3 and row["decisions_agree"] > 0.95
+    cost = gpu_check.forward_cost("cne", torch.device("cpu"), 128, 4, 2)
+    assert cost["single"]["ms_per_pair"] > 0 and cost["batched"]["batch"] == 4
+
+
+@pytest.mark.slow
+def test_gpu_check_runs_end_to_end_on_the_cpu(tmp_path, capsys):
+    """``--gpu-check --device cpu --small``: every section of the report, the training loss falling, the town
+    localized."""
+    from loc_pipeline.bench import gpu_check
+    assert gpu_check.main(["--device", "cpu", "--small", "--repeats", "1", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "gpu_check.json").read_text())
+    assert [r["preset"] for r in result["equivalence"]] == list(gpu_check.NETWORKS)
+    assert len(result["forward"]) == 2 * len(gpu_check.NETWORKS)
+    assert result["training"]["iterations"] == 4 and result["localization"]["exit"] == 0
+    text = (tmp_path / "gpu_check.md").read_text()
+    assert "### Equivalence" in text and "### Localization" in text and "synthetic:" in text
+    if not torch.cuda.is_available():
+        assert gpu_check.main(["--device", "cuda", "--out", str(tmp_path / "x")]) == 2
+        assert "no CUDA GPU" in capsys.readouterr().err

@@ -471,7 +471,8 @@ def targets(result: dict) -> list[dict]:
 
 
 MODES = ("The other benchmarks of the command, each with its own --help: --pruner-cost (a pruner's steps on real "
-         "features), --scale (every stage against the map size, local against Ray), --peer hloc DIR (the "
+         "features), --scale (every stage against the map size, local against Ray), --gpu-check (the report of a "
+         "CUDA machine: equivalence, forward, training, localization), --peer hloc DIR (the "
          "nearest-neighbour kernel against an hloc checkout), --peer hloc DIR --e2e (the pipeline against hloc's).")
 
 
