@@ -41,12 +41,13 @@ import yaml
 import matchers
 from matchers.base import USER_ERROR_EXIT, UserError
 from matchers.candidates import stored_candidate_mask
-from matchers.estimators import DRAW_METHODS
-from matchers.protocol import GT_INLIER_THRESHOLD, RATIO_THRESHOLD
+from matchers.estimators import DRAW_METHODS, ransac_filter
+from matchers.protocol import GT_INLIER_THRESHOLD, RANSAC_THRESHOLD, RATIO_THRESHOLD
 from matchers.presets import CANDIDATE_KINDS, PRESETS, PRUNER_PRESETS
 from matchers.pruner import LOGIT_CUT_KEYS as CUT_KEYS, PrunerMatcher, Pruned, candidate_kind, recorded_kinds
 
 from . import metrics
+from .intervals import interval_table, pose_scores
 from .data import CANDIDATES, candidate_mask, check_candidates, check_side_data, pair_quantities, read_pairs
 
 MODELS = ("lecot", "oanet", "cne")
@@ -82,7 +83,7 @@ def pruner(name: str, weights: str | Path | None = None, candidates: str | None 
     return matchers.get(network)(conf).eval()
 
 
-SETTABLE = {"prosac_order": ("prosac",), "amp": ()}
+SETTABLE = {"prosac_order": ("prosac",), "amp": (), "cascade_inliers": (), "max_candidates": ()}
 """The conf keys ``--set`` may give, with the estimators they need (none: any). Every other key is set by another
 option (``--weights``, ``--candidates``, ``--estimator``, ``NAME:DECISION@CUT``) or has no effect on these rows (the
 post-step is off, a set too small for the network is kept as it is)."""
@@ -197,10 +198,17 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
         conf = {**network_conf(name, None), **({"decision": decision} if name == "lecot" else {})}
         model = matchers.get(name).around(model, {**conf, "side": list(side)})
     candidates = candidates or candidate_kind(model.conf)
+    cap, cascade = model.conf.get("max_candidates"), model.conf.get("cascade_inliers")
     rows = []
     for p in pairs:
+        settled = settled_by_nn_ratio(p, cascade, estimator) if cascade else None
+        if settled is not None:
+            rows.append({**baseline_row(p, settled, estimator, draws), "network": False})
+            continue
         xs_all, ys_all = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
         idx = np.nonzero(candidate_mask(p, candidates))[0]
+        if cap and len(idx) > cap:
+            idx = np.sort(idx[np.argsort(p["ratios"].reshape(-1)[idx], kind="stable")[:cap]])
         if max_corr and len(idx) > max_corr:
             idx = idx[np.sort((rng or np.random.default_rng(0)).choice(len(idx), max_corr, replace=False))]
         xs, ys = xs_all[idx], ys_all[idx]
@@ -211,8 +219,8 @@ def evaluate_model(model, name: str, pairs: list[dict], ransac: bool = True, max
             pr = unpruned(p, idx)
         if candidates == "union":
             pr["mask"] = pr["mask"] | candidate_mask(p, "ratio-mutual")[idx]
-        rows.append(_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates in ("ratio-mutual", "wide"),
-                         estimator=estimator, draws=draws))
+        rows.append({**_row(pr, xs, ys, ys_all, dR, dt, ransac, relative=candidates in ("ratio-mutual", "wide"),
+                            estimator=estimator, draws=draws), "network": len(xs) >= model.net.min_points})
     return rows
 
 
@@ -261,11 +269,28 @@ def evaluate_baseline(pairs: list[dict], ratio: float | None = None, mutual: boo
             mask = np.ones(len(ys), bool)
         else:
             mask = stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), ratio, mutual)
-        prec, rec = metrics.precision_recall(mask, ys)
-        eq, et = _pose(p, mask, estimator)
-        rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et,
-                     **_draws(p, mask, draws, estimator)})
+        rows.append(baseline_row(p, mask, estimator, draws))
     return rows
+
+
+def baseline_row(p: dict, mask: np.ndarray, estimator: str = "ransac", draws: int = 1) -> dict:
+    """A pair's row of a fixed mask of its 1-NN matches: P/R, and the estimator's pose (by ascending ratio)."""
+    prec, rec = metrics.precision_recall(mask, p["ys"].reshape(-1))
+    eq, et = _pose(p, mask, estimator)
+    return {"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et, **_draws(p, mask, draws, estimator)}
+
+
+def settled_by_nn_ratio(p: dict, min_inliers: int, estimator: str) -> np.ndarray | None:
+    """The cascade on a dump pair (:mod:`matchers.cascade`): NN-ratio's (0.8, mutual) mask when ``estimator`` finds at
+    least ``min_inliers`` inliers among those matches (PROSAC by ascending ratio), else None."""
+    mask = stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), RATIO_THRESHOLD, True)
+    if mask.sum() < 5:
+        return None
+    xs = p["xs"].reshape(-1, 4)[mask]
+    method = "opencv" if estimator == "ransac" else estimator
+    inliers = ransac_filter(xs[:, :2].astype(np.float64), xs[:, 2:].astype(np.float64), method, RANSAC_THRESHOLD,
+                            -p["ratios"].reshape(-1)[mask])
+    return mask if int(inliers.sum()) >= min_inliers else None
 
 
 def evaluate_oracle(pairs: list[dict], estimator: str = "ransac", draws: int = 1) -> list[dict]:
@@ -434,8 +459,11 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, dict]:
     p.add_argument("--candidate-recall", action="store_true",
                    help="also print the share of the GT-consistent 1-NN matches each kind of candidates contains")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="a matcher conf value for every --model whose conf has KEY, e.g. prosac_order=mean "
-                        "(named in its rows)")
+                   help="a matcher conf value for every --model whose conf has KEY, e.g. prosac_order=mean, "
+                        "cascade_inliers=30, max_candidates=1024 (named in its rows)")
+    p.add_argument("--compare", metavar="ROW",
+                   help="add the table of every row's mAP5° minus this row's (a row name as printed, or its start, "
+                        "e.g. 'NN-ratio(0.8, mutual)'), with the 95 %% interval of the paired difference over pairs")
     a = p.parse_args(argv)
     if a.weights and len(a.weights) != len(a.model):
         p.error("give one --weights path per --model")
@@ -465,6 +493,15 @@ def main(argv=None) -> int:
         print("\n" + draws_table(results, len(pairs), a.estimator))
     if a.candidate_recall:
         print("\n" + recall_table(candidate_recall(pairs), len(pairs)))
+    if a.compare:
+        reference = next((name for name, _ in results if name == a.compare), None) or next(
+            (name for name, _ in results if name.startswith(a.compare)), None)
+        if reference is None:
+            print(f"error: --compare {a.compare}: no such row; rows: {', '.join(n for n, _ in results)}",
+                  file=sys.stderr)
+            return USER_ERROR_EXIT
+        what = f"mAP5° {ESTIMATOR_LABELS[a.estimator] if not a.no_ransac else 'no RANSAC'}"
+        print("\n" + interval_table([(name, np.asarray(s["scores"])) for name, s in results], reference, what))
     return 0
 
 
@@ -536,7 +573,7 @@ def _run_job(job, spec):
         name, rows = network_rows
     label = f"{name} ({Path(weights).name})" if weights else name
     print(f"{label}: {time.time() - t0:.1f} s", file=sys.stderr)
-    return label, metrics.summarize(rows)
+    return label, {**metrics.summarize(rows), "scores": pose_scores(rows, kind="ransac" if ransac else "noransac")}
 
 
 def _network_rows(spec: str, weights, sets: dict | None, pairs: list[dict], data: str, ransac: bool,
@@ -560,7 +597,10 @@ def _network_rows(spec: str, weights, sets: dict | None, pairs: list[dict], data
         spec = f"{spec} ∪ {NN_RATIO_MUTUAL}"
     elif candidates not in (None, preset_kind(model)):
         spec = f"{spec} on {candidates} candidates"
-    return spec + sets_label(own_sets(network, sets)), rows
+    spec += sets_label(own_sets(network, sets))
+    if matcher.conf.get("cascade_inliers"):
+        spec += f" (network on {sum(r['network'] for r in rows)} of {len(rows)} pairs)"
+    return spec, rows
 
 
 if __name__ == "__main__":
