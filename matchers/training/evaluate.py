@@ -280,17 +280,25 @@ def baseline_row(p: dict, mask: np.ndarray, estimator: str = "ransac", draws: in
     return {"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et, **_draws(p, mask, draws, estimator)}
 
 
-def settled_by_nn_ratio(p: dict, min_inliers: int, estimator: str) -> np.ndarray | None:
-    """The cascade on a dump pair (:mod:`matchers.cascade`): NN-ratio's (0.8, mutual) mask when ``estimator`` finds at
-    least ``min_inliers`` inliers among those matches (PROSAC by ascending ratio), else None."""
-    mask = stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), RATIO_THRESHOLD, True)
+def nn_ratio_mask(p: dict) -> np.ndarray:
+    """A dump pair's NN-ratio (0.8, mutual) matches among its 1-NN matches."""
+    return stored_candidate_mask(p["ratios"], p["mutuals"], p.get("ratios1"), RATIO_THRESHOLD, True)
+
+
+def nn_ratio_inliers(p: dict, estimator: str) -> int:
+    """What the cascade counts on a dump pair (:mod:`matchers.cascade`): ``estimator``'s inliers among NN-ratio's
+    matches (PROSAC by ascending ratio); 0 with fewer than 5 matches."""
+    mask = nn_ratio_mask(p)
     if mask.sum() < 5:
-        return None
-    xs = p["xs"].reshape(-1, 4)[mask]
+        return 0
+    xs = p["xs"].reshape(-1, 4)[mask].astype(np.float64)
     method = "opencv" if estimator == "ransac" else estimator
-    inliers = ransac_filter(xs[:, :2].astype(np.float64), xs[:, 2:].astype(np.float64), method, RANSAC_THRESHOLD,
-                            -p["ratios"].reshape(-1)[mask])
-    return mask if int(inliers.sum()) >= min_inliers else None
+    return int(ransac_filter(xs[:, :2], xs[:, 2:], method, RANSAC_THRESHOLD, -p["ratios"].reshape(-1)[mask]).sum())
+
+
+def settled_by_nn_ratio(p: dict, min_inliers: int, estimator: str) -> np.ndarray | None:
+    """The cascade on a dump pair: NN-ratio's mask when :func:`nn_ratio_inliers` reaches ``min_inliers``, else None."""
+    return nn_ratio_mask(p) if nn_ratio_inliers(p, estimator) >= min_inliers else None
 
 
 def evaluate_oracle(pairs: list[dict], estimator: str = "ransac", draws: int = 1) -> list[dict]:
