@@ -67,6 +67,8 @@ def main(argv=None) -> int:
     p.add_argument("--draws", type=int, default=10)
     p.add_argument("--max-candidates", type=int, default=None, help="the cap, as the matcher's max_candidates")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--save", type=Path, default=None,
+                   help="also write every row's per-pair scores (.npz, one array a row) for paired comparisons")
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -75,6 +77,7 @@ def main(argv=None) -> int:
         check_candidates(path, "ratio-mutual")
         pairs += read_pairs(path)
     sets = {"max_candidates": a.max_candidates} if a.max_candidates else {}
+    saved = {}
     for model in a.model:
         for path in a.data:
             check_side_data(path, pruner(model).side)
@@ -82,6 +85,9 @@ def main(argv=None) -> int:
         cap = f", max_candidates={a.max_candidates}" if a.max_candidates else ""
         print(f"\n### {model}{cap} on {', '.join(d.name for d in a.data)}\n", flush=True)
         print(table(rows, ESTIMATOR_LABELS[a.estimator], len(pairs), a.draws), flush=True)
+        saved.update({row["method"] + cap: row["scores"] for row in rows})
+        if a.save:
+            np.savez(a.save, **saved)
     return 0
 
 
