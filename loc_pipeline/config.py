@@ -31,6 +31,68 @@ MATCHER_HELP = ("a matcher preset (" + ", ".join(PRESETS) + ") or a matcher modu
                 "configuration: 'lecot' is the preset lecot; 'nearest_neighbor' alone is hloc's mutual check, "
                 "NN-mutual); it replaces the config's matcher section (matchers/presets.py)")
 
+ADAPT_CONF = {
+    "minutes": 0.0,
+    "max_iterations": None,
+    "holdout": 0.25,
+    "night_fraction": 0.5,
+    "lr": 5e-5,
+    "batch": 4,
+    "num_corr": 1024,
+    "val_every": 20,
+    "val_draws": 3,
+    "max_val_pairs": 60,
+    "min_covisible": 50,
+    "min_train_pairs": 16,
+    "min_val_pairs": 8,
+    "control": None,
+    "seed": 0,
+}
+"""The ``adapt`` section (``loc_pipeline.adapt``). ``minutes``: the fine-tune's wall-time budget, 0 for no
+adaptation. ``max_iterations``: also stop there (null: the minutes alone decide; a number makes a run repeatable). ``holdout``: the share of database images whose pairs only
+score checkpoints. ``night_fraction``: the share of pairs whose second image is night-like. ``lr``, ``batch``,
+``num_corr`` (correspondences a training pair is subsampled to), ``val_every`` (iterations between scores),
+``val_draws`` (PROSAC draws a held-out pair), ``max_val_pairs``: the fine-tune's. ``min_covisible``: 3D points two
+database images must share to make a pair. ``min_train_pairs``, ``min_val_pairs``: a smaller map is not adapted.
+``control``: a generic dump for the equal-compute control, or null. ``seed``: the held-out draw, the night-like
+copies' and the batches'."""
+
+
+def check_adapt(conf: dict) -> None:
+    """Refuse ``adapt`` values out of range, naming the key."""
+    def bad(key: str, what: str) -> ConfigError:
+        return ConfigError(f"config key 'adapt.{key}' must be {what}, got {conf[key]!r}")
+
+    def whole(key: str, low: int, allow_none: bool = False) -> None:
+        value = conf[key]
+        if value is None and allow_none:
+            return
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise bad(key, f"a whole number >= {low}" + (" or null" if allow_none else ""))
+
+    def number(key: str) -> float:
+        value = conf[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad(key, "a number")
+        return float(value)
+
+    if not number("minutes") >= 0:
+        raise bad("minutes", ">= 0 (0: no adaptation)")
+    if not 0 < number("holdout") < 1:
+        raise bad("holdout", "a share strictly between 0 and 1")
+    if not 0 <= number("night_fraction") <= 1:
+        raise bad("night_fraction", "a share in [0, 1]")
+    if not number("lr") > 0:
+        raise bad("lr", "> 0")
+    whole("max_iterations", 1, allow_none=True)
+    for key in ("batch", "num_corr", "val_every", "val_draws", "max_val_pairs", "min_covisible", "min_train_pairs",
+                "min_val_pairs"):
+        whole(key, 1)
+    whole("seed", 0)
+    if conf["control"] is not None and not isinstance(conf["control"], str):
+        raise bad("control", "the path of a training dump (loc_pipeline.dump) or null")
+
+
 DEFAULTS: dict[str, Any] = {
     "extract": {**extract.DEFAULT_CONF, "backend": "opencv"},
     "pairs": {
@@ -43,6 +105,7 @@ DEFAULTS: dict[str, Any] = {
     "retrieval": dict(retrieval.DEFAULT_CONF),
     "triangulation": dict(triangulate.DEFAULT_CONF),
     "localization": dict(localization.DEFAULT_CONF),
+    "adapt": dict(ADAPT_CONF),
     "evaluation": {"thresholds": None},
     "device": "cpu",
     "dataset": None,
@@ -149,6 +212,7 @@ def validate(config: dict) -> dict:
         if not (isinstance(t, (list, tuple)) and len(t) == 2 and all(isinstance(x, (int, float)) and x > 0 for x in t)):
             raise ConfigError("config key 'evaluation.thresholds' must be null, 'aachen', 'paper' or a list of "
                               f"[metres, degrees], got {t!r}")
+    check_adapt(resolved["adapt"])
     resolved["matcher"] = resolve_matcher(matcher)
     return resolved
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from matchers.base import check_device
 
-from . import (__version__, config as config_mod, datasets, evaluate, extract, localization, match, pairs, reconstruct,
+from . import (__version__, adapt, config as config_mod, datasets, evaluate, extract, localization, match, pairs, reconstruct,
                retrieval, triangulate)
 from .runtime import errors, executor, lock
 from .datasets.base import Split
@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set matcher.ratio_threshold=0.8 (repeatable)")
     p.add_argument("--outputs", type=Path, help="output folder (default: outputs/<dataset>/<matcher>)")
+    p.add_argument("--adapt", type=float, metavar="MINUTES", default=None,
+                   help="fine-tune the pruner on the map's own database pairs for at most MINUTES before matching the "
+                        "queries (config section 'adapt'; loc_pipeline.adapt, docs/adapt.md)")
     p.add_argument("--overwrite", action="store_true", help="recompute every stage instead of resuming")
     p.add_argument("--skip-unreadable", action="store_true",
                    help="skip unreadable images with a warning instead of stopping")
@@ -183,8 +186,11 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
         logger.warning("WARNING: %s — every query of %s counts as failed", err, split.name)
         results = localization.write_all_failed(split.queries, out / "results.txt", str(err))
         return {**entry, "results": str(results), "log": str(localization.log_path(results)), "warning": str(err)}
-    matches_loc = timed("match_loc", match.main, conf["matcher"], pairs_q, features,
-                        out / f"matches-loc-{tag}.h5", overwrite, intrinsics, conf["device"],
+    matcher_loc = conf["matcher"]
+    if conf["adapt"]["minutes"] > 0:
+        matcher_loc, entry["adapt"] = timed("adapt", adapted_matcher, conf, sfm, split, features, out / f"adapt-{tag}")
+    matches_loc = timed("match_loc", match.main, matcher_loc, pairs_q, features,
+                        out / f"matches-loc-{match.matcher_tag(matcher_loc)}.h5", overwrite, intrinsics, conf["device"],
                         conf["match"]["batch_size"], conf["executor"])
     results = timed("localize", localization.main, sfm, split.queries, pairs_q, features, matches_loc,
                     out / "results.txt", conf["localization"], overwrite)
@@ -196,6 +202,20 @@ def run_split(split: Split, conf: dict, out: Path, root: Path, overwrite: bool, 
     if any(shares.values()):
         entry["network_share"] = shares
     return entry
+
+
+def adapted_matcher(conf: dict, sfm: Path, split: Split, features: Path, workdir: Path) -> tuple[dict, dict]:
+    """The matcher section to match the queries with after adapting it to the map ``sfm`` (``loc_pipeline.adapt``),
+    and what the manifest records of it; a map too small to adapt is reported by name and runs unadapted."""
+    extract_conf = {k: v for k, v in conf["extract"].items() if k != "backend"}
+    try:
+        report = adapt.adapt_to_map(conf["matcher"], sfm, split.image_dir, features, conf["adapt"], extract_conf,
+                                    workdir, conf["extract"]["backend"], conf["device"])
+    except adapt.MapTooSmallError as err:
+        logger.warning("WARNING: %s — matching %s's queries unadapted", err, split.name or "the")
+        return conf["matcher"], {"skipped": str(err)}
+    keep = ("kept", "scores", "pairs", "iterations", "train_s", "wall_s", "held_out_images", "control")
+    return report["matcher"], {"report": str(workdir / adapt.REPORT), **{k: report[k] for k in keep if k in report}}
 
 
 def h5_config_hash(path: Path) -> str:
@@ -227,12 +247,16 @@ def with_night_queries(splits: list[Split], dataset: str, work_dir: Path, seed: 
 
 
 def run(args: argparse.Namespace) -> dict:
-    conf = config_mod.load(args.config, args.overrides, args.matcher)
+    overrides = [*args.overrides, *([f"adapt.minutes={args.adapt}"] if args.adapt is not None else [])]
+    conf = config_mod.load(args.config, overrides, args.matcher)
     executor.apply_arguments(conf, args)
     dataset = args.dataset or conf.get("dataset") or "synthetic"
     check_device(conf["device"], "--set device=")
     check_weights(conf["matcher"])
-    out = Path(args.outputs or Path("outputs") / dataset / run_label(conf["matcher"]))
+    if conf["adapt"]["minutes"] > 0:
+        adapt.check_matcher(conf["matcher"])
+    label = run_label(conf["matcher"]) + (f"-adapt{conf['adapt']['minutes']:g}" if conf["adapt"]["minutes"] > 0 else "")
+    out = Path(args.outputs or Path("outputs") / dataset / label)
     with lock.hold(out), executor.session(conf["executor"]):
         return run_locked(args, conf, dataset, out)
 
