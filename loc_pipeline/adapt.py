@@ -6,7 +6,8 @@ those pairs with the run's features (``loc_pipeline.dump``; a share ``night_frac
 image night-like, ``datasets.night``), holds a share ``holdout`` of the database images out, fine-tunes the matcher's
 weights on the pairs of the others for at most ``minutes`` of wall time (``matchers.training.train``), and keeps the
 checkpoint that scores best on the pairs of the held-out images (mAP5 with PROSAC, the presets' post-step), or the
-original weights when none beats them. Query images are never read.
+original weights when none beats them. Query images are never read. ``map-pairs.txt`` lists the covisible pairs
+considered (``train`` or ``val``; the dump keeps those with 15 ground-truth inliers, optical axes under 60° apart).
 
 ``control: DUMP.h5`` (a generic training dump, ``loc_pipeline.dump``) also fine-tunes for the same minutes on that
 dump and scores it on the same held-out pairs: a gain that the control matches is more training, not the map.
@@ -152,20 +153,36 @@ def train_args(preset: str, kind: str, side: list[str], weights: Path, train: Pa
     return train_mod.parse_args(argv)
 
 
-def held_out_score(a, weights: Path) -> float:
-    """mAP5 with PROSAC (``val_draws`` draws a pair) of the weights file on the held-out pairs, as the fine-tune
-    scores its checkpoints."""
+def held_out_pairs(a) -> list[dict]:
+    """The held-out pairs the fine-tune scores on (``max_val_pairs`` of them, spread evenly, as ``train`` thins)."""
     from matchers.training.data import read_pairs
-    from matchers.training.evaluate import load_model
-    from matchers.training.train import validate
 
     pairs = read_pairs(a.val)
     if a.val_pairs and len(pairs) > a.val_pairs:
         pairs = pairs[:: -(-len(pairs) // a.val_pairs)]
+    return pairs
+
+
+def held_out_score(a, weights: Path) -> float:
+    """mAP5 with PROSAC (``val_draws`` draws a pair) of the weights file on the held-out pairs, as the fine-tune
+    scores its checkpoints."""
+    from matchers.training.evaluate import load_model
+    from matchers.training.train import validate
+
     net = load_model(a.preset, weights)
-    m = validate(net, a.model, pairs, a.val_num_corr, ransac=True, candidates=a.candidates, decision=a.decision,
+    m = validate(net, a.model, held_out_pairs(a), a.val_num_corr, ransac=True, candidates=a.candidates, decision=a.decision,
                  side=a.side, estimator="prosac", draws=a.val_draws)
     return float(m["mAP5_ransac"])
+
+
+def nn_ratio_score(a) -> float:
+    """NN-ratio's (0.8, mutual: hloc's) mAP5 with PROSAC on the same held-out pairs, the reference a pruner must beat."""
+    from matchers.protocol import RATIO_THRESHOLD
+    from matchers.training import metrics
+    from matchers.training.evaluate import evaluate_baseline
+
+    m = metrics.summarize(evaluate_baseline(held_out_pairs(a), RATIO_THRESHOLD, True, "prosac", a.val_draws))
+    return float(np.mean(m["mAP5_ransac_draws"]) if "mAP5_ransac_draws" in m else m["mAP5_ransac"])
 
 
 def fine_tune(a, original_score: float, out: Path, meta: dict) -> dict:
@@ -211,11 +228,12 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
     from matchers.pruner import candidate_kind, fitting_preset
     from matchers.nets._checkpoint import read_meta
 
-    from .formats.io import atomic_write_json, config_hash
+    from .formats.io import atomic_write_json, atomic_write_text, config_hash
 
     check_matcher(matcher_conf)
     check_adapt(conf)
     workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
     key = config_hash({"matcher": matcher_conf, "adapt": conf, "extract": extract_conf, "backend": backend,
                        "model": model_digest(model_dir)})
     report_path = workdir / REPORT
@@ -232,6 +250,10 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
     preset = fitting_preset(network, kind)
     split = split_map(images, model_dir, conf)
     names = sorted(v.name for v in split.source.views)
+    views = split.source.views
+    atomic_write_text(workdir / "map-pairs.txt", "".join(
+        f"{views[i].name} {views[j].name} {part}\n" for part, pairs in (("train", split.train), ("val", split.val))
+        for i, j in pairs))
     feats = map_features(features, names, workdir / "features.h5")
     train_h5, val_h5, counts = dump_map(split, feats, conf, extract_conf, backend, device, workdir)
     if counts["train"] < conf["min_train_pairs"] or counts["val"] < conf["min_val_pairs"]:
@@ -255,9 +277,10 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
                           "schedule": "constant", "geo_warmup": 0}
     result = fine_tune(a, score0, adapted, meta)
     report = {"key": key, "preset": preset, "original_weights": str(original), "held_out_images": split.held_out,
+              "pairs_file": str(workdir / "map-pairs.txt"),
               "map_images": len(names), "pairs": counts, "dump_s": round(dumped_s, 1),
               "scores": {"metric": "mAP5 (PROSAC) on the held-out map pairs", "original": score0,
-                         "adapted": result["score"]},
+                         "adapted": result["score"], "NN-ratio": nn_ratio_score(a)},
               "iterations": result["iterations"], "train_s": result["train_s"], "kept": result["kept"],
               "matcher": {**matcher_conf, "weights": str(adapted)} if result["kept"] == "adapted" else matcher_conf}
     if conf["control"]:
@@ -270,8 +293,9 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
         report["control"] = {"dump": str(control), "iterations": c_result["iterations"], "kept": c_result["kept"]}
     report["wall_s"] = round(time.perf_counter() - start, 1)
     atomic_write_json(report_path, report)
-    logger.info("adapt: held-out mAP5 %.1f -> %.1f (%s weights, %d iterations in %.0f s)%s", 100 * score0,
-                100 * result["score"], result["kept"], result["iterations"], result["train_s"],
+    logger.info("adapt: held-out mAP5 %.1f -> %.1f (%s weights, %d iterations in %.0f s; NN-ratio %.1f)%s",
+                100 * score0, 100 * result["score"], result["kept"], result["iterations"], result["train_s"],
+                100 * report["scores"]["NN-ratio"],
                 f"; control {100 * report['scores']['control']:.1f}" if conf["control"] else "")
     return report
 

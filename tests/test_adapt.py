@@ -62,6 +62,10 @@ def test_adapted_run_never_sees_a_query_and_resumes_identically(town_lecot_run, 
     assert seen and not seen & queries
     assert {n.split("/", 1)[1] if n.startswith("night-") else n for n in seen} <= db
     assert set(report["held_out_images"]) <= db
+    listed = [line.split() for line in Path(report["pairs_file"]).read_text().splitlines()]
+    assert listed and {n for a, b, _ in listed for n in (a, b)} <= db
+    assert all((a in report["held_out_images"] or b in report["held_out_images"]) == (part == "val")
+               for a, b, part in listed)
     matches = Path(first["matches_loc"])
     expected_tag = report["matcher"].get("weights") == str(workdir / "lecot_adapted.pth")
     assert expected_tag == (report["kept"] == "adapted")
