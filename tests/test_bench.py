@@ -115,6 +115,10 @@ def test_scale_bench_refuses_an_unknown_rate_matcher_before_running(tmp_path, ca
     err = capsys.readouterr().err
     assert "--rate-matchers" in err and "lecot-fast" in err and "lecot-ratio" in err
     assert not (tmp_path / "scale.json").exists()
+    assert bench_scale.main(["--rate-matchers", "lecot:max_candidate=1024", "--out", str(tmp_path)]) == 2
+    assert "max_candidate" in capsys.readouterr().err
+    assert bench_scale.rate_matcher("lecot:max_candidates=1024,cascade_inliers=100") == {
+        "name": "lecot", "max_candidates": 1024, "cascade_inliers": 100}
 
 
 def test_scale_plan_has_a_match_row_for_every_rated_preset():

@@ -103,6 +103,20 @@ def summarize(size: int, mode: str, run: dict, out: Path, reference: Path | None
     return row
 
 
+def rate_matcher(spec: str) -> dict:
+    """The matcher section of a ``--rate-matchers`` entry ``PRESET[:KEY=VALUE,...]`` (e.g.
+    ``lecot:max_candidates=1024``), validated; a bad preset or key raises ConfigError naming it."""
+    name, _, sets = spec.partition(":")
+    section = config.matcher_conf(name)
+    for assignment in filter(None, sets.split(",")):
+        key, eq, value = assignment.partition("=")
+        if not eq:
+            raise config.ConfigError(f"{spec}: expected KEY=VALUE after ':', got {assignment!r}")
+        section[key.strip()] = config.parse_value(value)
+    config.resolve_matcher(section)
+    return section
+
+
 def rates_at(keypoints: int, work: Path, images: Path, names: list[str], matchers: list[str]) -> dict:
     """Per-item rates of extraction and of matching with each ``--matcher`` preset of ``matchers`` at Aachen's
     settings, one process, torch on 1 thread."""
@@ -115,7 +129,7 @@ def rates_at(keypoints: int, work: Path, images: Path, names: list[str], matcher
         out = {"extract_img_per_s": len(names) / (time.perf_counter() - start), "images": len(names)}
         pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
         for name in matchers:
-            conf = config.matcher_conf(name)
+            conf = rate_matcher(name)
             subset = pairs if conf["name"] == "nearest_neighbor" else pairs[:16]
             path = write_pairs(work / f"pairs-{name}.txt", subset)
             start = time.perf_counter()
@@ -201,7 +215,8 @@ def parse_args(argv):
     p.add_argument("--matcher", default="NN-mutual", help="the scaling runs' --matcher preset (default NN-mutual)")
     p.add_argument("--rate-keypoints", type=int, default=4096, help="keypoints of the rates the plan uses")
     p.add_argument("--rate-matchers", nargs="+", default=["NN-ratio", "lecot", "lecot-ratio"],
-                   help="--matcher presets whose matching rates the plan uses (default NN-ratio lecot lecot-ratio)")
+                   help="--matcher presets whose matching rates the plan uses, each PRESET[:KEY=VALUE,...] (e.g. "
+                        "lecot:max_candidates=1024; default NN-ratio lecot lecot-ratio)")
     p.add_argument("--out", type=Path, default=Path("outputs") / "bench_scale",
                    help="folder for scale.json and scale.md, the only files written (default outputs/bench_scale)")
     return p.parse_args(argv)
@@ -214,8 +229,9 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --modes must include local (the reference of every comparison)", file=sys.stderr)
         return 2
     try:
-        for name in [args.matcher, *args.rate_matchers]:
-            config.matcher_conf(name)
+        config.matcher_conf(args.matcher)
+        for spec in args.rate_matchers:
+            rate_matcher(spec)
     except config.ConfigError as err:
         print(f"error: --matcher / --rate-matchers: {err}", file=sys.stderr)
         return 2
