@@ -198,7 +198,7 @@ def fine_tune(a, original_score: float, out: Path, meta: dict) -> dict:
               "best_checkpoint_score": summary["best_acc"], "score": original_score, "kept": "original"}
     if summary["best_acc"] > original_score:
         tmp = out.with_suffix(".tmp.pth")
-        export(a.out / "model_best.pth", tmp, meta)
+        export(a.out / "model_best.pth", tmp, meta, fp32=True)  # fp16 rounding undid a fine-tune's gain
         score = held_out_score(a, tmp)
         if score > original_score:
             tmp.replace(out)
