@@ -246,6 +246,12 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
     start = time.perf_counter()
     matcher = matchers.get(matcher_conf["name"])(matcher_conf)
     network, kind = matcher_conf["name"], candidate_kind(matcher_conf)
+    if kind is None:
+        raise ConfigError(f"--adapt: matcher.ratio_threshold / do_mutual_check of {network} make candidates no preset "
+                          "trains on; adapt a preset's candidates (e.g. --matcher lecot)")
+    control = Path(conf["control"]) if conf["control"] else None
+    if control is not None and not control.is_file():
+        raise ConfigError(f"config key 'adapt.control': no such dump {control}")
     original = Path(matcher.weights_path)
     preset = fitting_preset(network, kind)
     split = split_map(images, model_dir, conf)
@@ -283,10 +289,7 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
                          "adapted": result["score"], "NN-ratio": nn_ratio_score(a)},
               "iterations": result["iterations"], "train_s": result["train_s"], "kept": result["kept"],
               "matcher": {**matcher_conf, "weights": str(adapted)} if result["kept"] == "adapted" else matcher_conf}
-    if conf["control"]:
-        control = Path(conf["control"])
-        if not control.exists():
-            raise ConfigError(f"config key 'adapt.control': no such dump {control}")
+    if control is not None:
         c = train_args(preset, kind, side, original, control, val_h5, workdir / "control", conf, conf["minutes"])
         c_result = fine_tune(c, score0, workdir / f"{network}_control.pth", {**meta, "control": control.name})
         report["scores"]["control"] = c_result["score"]
@@ -296,7 +299,7 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
     logger.info("adapt: held-out mAP5 %.1f -> %.1f (%s weights, %d iterations in %.0f s; NN-ratio %.1f)%s",
                 100 * score0, 100 * result["score"], result["kept"], result["iterations"], result["train_s"],
                 100 * report["scores"]["NN-ratio"],
-                f"; control {100 * report['scores']['control']:.1f}" if conf["control"] else "")
+                f"; control {100 * report['scores']['control']:.1f}" if control is not None else "")
     return report
 
 

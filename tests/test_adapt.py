@@ -106,3 +106,5 @@ def test_standalone_adapt_writes_the_chosen_weights(town_lecot_run, small_town, 
     assert adapt.main([*argv[:-2 * len(QUICK)], "--out", str(tmp_path / "x.pth"), "--workdir", str(tmp_path / "w"),
                        *[x for s in QUICK for x in ("--set", s)], *small]) == 2
     assert "adapt.min_val_pairs=100000" in capsys.readouterr().err
+    assert adapt.main([*argv, "--control", str(tmp_path / "missing.h5")]) == 2
+    assert "config key 'adapt.control': no such dump" in capsys.readouterr().err
