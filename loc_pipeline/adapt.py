@@ -218,6 +218,51 @@ def model_digest(model_dir: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def reusable_report(path: Path, key: str) -> dict | None:
+    """The ``adapt.json`` of an earlier run with the same ``key`` whose chosen weights still exist, else None."""
+    if not path.exists():
+        return None
+    report = json.loads(path.read_text())
+    if report.get("key") != key or (report["kept"] == "adapted" and not Path(report["matcher"]["weights"]).exists()):
+        return None
+    logger.info("adapt: reusing %s (%s weights)", path, report["kept"])
+    return report
+
+
+def prepare_map(model_dir: Path, images: Path, features: Path, conf: dict, extract_conf: dict, backend: str,
+                device: str, workdir: Path) -> tuple[MapSplit, Path, Path, dict]:
+    """Split the map, list its pairs (``map-pairs.txt``), copy its features and dump its pairs; a map too small for
+    ``min_train_pairs`` / ``min_val_pairs`` raises :class:`MapTooSmallError` naming them."""
+    from .formats.io import atomic_write_text
+
+    split = split_map(images, model_dir, conf)
+    views = split.source.views
+    atomic_write_text(workdir / "map-pairs.txt", "".join(
+        f"{views[i].name} {views[j].name} {part}\n" for part, pairs in (("train", split.train), ("val", split.val))
+        for i, j in pairs))
+    names = sorted(v.name for v in views)
+    feats = map_features(features, names, workdir / "features.h5")
+    train_h5, val_h5, counts = dump_map(split, feats, conf, extract_conf, backend, device, workdir)
+    if counts["train"] < conf["min_train_pairs"] or counts["val"] < conf["min_val_pairs"]:
+        raise MapTooSmallError(
+            f"adapt: the map {model_dir} gives {counts['train']} training and {counts['val']} held-out pairs "
+            f"({len(names)} database images, {len(split.held_out)} held out); adaptation needs at least "
+            f"adapt.min_train_pairs={conf['min_train_pairs']} and adapt.min_val_pairs={conf['min_val_pairs']}")
+    return split, train_h5, val_h5, counts
+
+
+def weights_meta(original: Path, network: str, kind: str, side: list[str], adapted: dict, conf: dict) -> dict:
+    """The meta of an adapted weights file: what it is for, how it was adapted, and the original file's fitted
+    PROSAC order (kept as it was fitted for the original weights)."""
+    from matchers.nets._checkpoint import read_meta
+
+    base = read_meta(original)
+    meta = {"model": network, "candidates": kind, "side": side, "adapted": adapted,
+            "train_args": {"lr": conf["lr"], "batch": conf["batch"], "num_corr": conf["num_corr"],
+                           "schedule": "constant", "geo_warmup": 0}}
+    return {**meta, **{k: base[k] for k in ("order_weights", "order_fit") if k in base}}
+
+
 def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Path, conf: dict, extract_conf: dict,
                  workdir: Path, backend: str = "opencv", device: str = "cpu") -> dict:
     """Adapt the matcher of ``matcher_conf`` to the map ``model_dir`` (``features`` of its images, read only);
@@ -226,9 +271,8 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
     images, the scores before and after, the control's and the cost."""
     import matchers
     from matchers.pruner import candidate_kind, fitting_preset
-    from matchers.nets._checkpoint import read_meta
 
-    from .formats.io import atomic_write_json, atomic_write_text, config_hash
+    from .formats.io import atomic_write_json, config_hash
 
     check_matcher(matcher_conf)
     check_adapt(conf)
@@ -237,12 +281,9 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
     key = config_hash({"matcher": matcher_conf, "adapt": conf, "extract": extract_conf, "backend": backend,
                        "model": model_digest(model_dir)})
     report_path = workdir / REPORT
-    if report_path.exists():
-        report = json.loads(report_path.read_text())
-        weights = report["matcher"].get("weights")
-        if report.get("key") == key and (report["kept"] == "original" or Path(weights).exists()):
-            logger.info("adapt: reusing %s (%s weights)", report_path, report["kept"])
-            return report
+    previous = reusable_report(report_path, key)
+    if previous is not None:
+        return previous
     start = time.perf_counter()
     matcher = matchers.get(matcher_conf["name"])(matcher_conf)
     network, kind = matcher_conf["name"], candidate_kind(matcher_conf)
@@ -254,33 +295,17 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
         raise ConfigError(f"config key 'adapt.control': no such dump {control}")
     original = Path(matcher.weights_path)
     preset = fitting_preset(network, kind)
-    split = split_map(images, model_dir, conf)
+    split, train_h5, val_h5, counts = prepare_map(model_dir, images, features, conf, extract_conf, backend, device,
+                                                  workdir)
     names = sorted(v.name for v in split.source.views)
-    views = split.source.views
-    atomic_write_text(workdir / "map-pairs.txt", "".join(
-        f"{views[i].name} {views[j].name} {part}\n" for part, pairs in (("train", split.train), ("val", split.val))
-        for i, j in pairs))
-    feats = map_features(features, names, workdir / "features.h5")
-    train_h5, val_h5, counts = dump_map(split, feats, conf, extract_conf, backend, device, workdir)
-    if counts["train"] < conf["min_train_pairs"] or counts["val"] < conf["min_val_pairs"]:
-        raise MapTooSmallError(
-            f"adapt: the map {model_dir} gives {counts['train']} training and {counts['val']} held-out pairs "
-            f"({len(names)} database images, {len(split.held_out)} held out); adaptation needs at least "
-            f"adapt.min_train_pairs={conf['min_train_pairs']} and adapt.min_val_pairs={conf['min_val_pairs']}")
     dumped_s = time.perf_counter() - start
     side = list(matcher.side)
-    base_meta = read_meta(original)
-    meta = {"model": network, "candidates": kind, "side": side,
-            "adapted": {"from": original.name, "map_images": len(names), "held_out_images": len(split.held_out),
-                        "pairs": counts, "minutes": conf["minutes"]}}
-    for k in ("order_weights", "order_fit"):
-        if k in base_meta:
-            meta[k] = base_meta[k]  # the PROSAC order fitted for the original weights
+    meta = weights_meta(original, network, kind, side, {
+        "from": original.name, "map_images": len(names), "held_out_images": len(split.held_out), "pairs": counts,
+        "minutes": conf["minutes"]}, conf)
     a = train_args(preset, kind, side, original, train_h5, val_h5, workdir / "run", conf, conf["minutes"])
     score0 = held_out_score(a, original)
     adapted = workdir / f"{network}_adapted.pth"
-    meta["train_args"] = {"lr": conf["lr"], "batch": conf["batch"], "num_corr": conf["num_corr"],
-                          "schedule": "constant", "geo_warmup": 0}
     result = fine_tune(a, score0, adapted, meta)
     report = {"key": key, "preset": preset, "original_weights": str(original), "held_out_images": split.held_out,
               "pairs_file": str(workdir / "map-pairs.txt"),
