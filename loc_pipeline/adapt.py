@@ -170,13 +170,13 @@ def held_out_score(a, weights: Path) -> float:
     from matchers.training.train import validate
 
     net = load_model(a.preset, weights)
-    m = validate(net, a.model, held_out_pairs(a), a.val_num_corr, ransac=True, candidates=a.candidates, decision=a.decision,
-                 side=a.side, estimator="prosac", draws=a.val_draws)
+    m = validate(net, a.model, held_out_pairs(a), a.val_num_corr, ransac=True, candidates=a.candidates,
+                 decision=a.decision, side=a.side, estimator="prosac", draws=a.val_draws)
     return float(m["mAP5_ransac"])
 
 
 def nn_ratio_score(a) -> float:
-    """NN-ratio's (0.8, mutual: hloc's) mAP5 with PROSAC on the same held-out pairs, the reference a pruner must beat."""
+    """NN-ratio's (0.8, mutual: hloc's) mAP5 with PROSAC on the same held-out pairs: what a pruner must beat."""
     from matchers.protocol import RATIO_THRESHOLD
     from matchers.training import metrics
     from matchers.training.evaluate import evaluate_baseline
@@ -231,10 +231,12 @@ def reusable_report(path: Path, key: str) -> dict | None:
 
 def prepare_map(model_dir: Path, images: Path, features: Path, conf: dict, extract_conf: dict, backend: str,
                 device: str, workdir: Path) -> tuple[MapSplit, Path, Path, dict]:
-    """Split the map, list its pairs (``map-pairs.txt``), copy its features and dump its pairs; a map too small for
+    """Split the map, list its pairs (``map-pairs.txt``), copy its features and dump its pairs into ``workdir`` (one
+    folder per map, features and split keys, so that no stale dump is reused); a map too small for
     ``min_train_pairs`` / ``min_val_pairs`` raises :class:`MapTooSmallError` naming them."""
     from .formats.io import atomic_write_text
 
+    workdir.mkdir(parents=True, exist_ok=True)
     split = split_map(images, model_dir, conf)
     views = split.source.views
     atomic_write_text(workdir / "map-pairs.txt", "".join(
@@ -295,8 +297,11 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
         raise ConfigError(f"config key 'adapt.control': no such dump {control}")
     original = Path(matcher.weights_path)
     preset = fitting_preset(network, kind)
+    digest = {k: conf[k] for k in ("holdout", "night_fraction", "seed", "min_covisible")}
+    digest.update(extract=extract_conf, backend=backend, model=model_digest(model_dir))
+    map_dir = workdir / f"map-{config_hash(digest)[:8]}"
     split, train_h5, val_h5, counts = prepare_map(model_dir, images, features, conf, extract_conf, backend, device,
-                                                  workdir)
+                                                  map_dir)
     names = sorted(v.name for v in split.source.views)
     dumped_s = time.perf_counter() - start
     side = list(matcher.side)
@@ -308,7 +313,7 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
     adapted = workdir / f"{network}_adapted.pth"
     result = fine_tune(a, score0, adapted, meta)
     report = {"key": key, "preset": preset, "original_weights": str(original), "held_out_images": split.held_out,
-              "pairs_file": str(workdir / "map-pairs.txt"),
+              "map_dir": str(map_dir), "pairs_file": str(map_dir / "map-pairs.txt"),
               "map_images": len(names), "pairs": counts, "dump_s": round(dumped_s, 1),
               "scores": {"metric": "mAP5 (PROSAC) on the held-out map pairs", "original": score0,
                          "adapted": result["score"], "NN-ratio": nn_ratio_score(a)},
@@ -329,10 +334,13 @@ def adapt_to_map(matcher_conf: dict, model_dir: Path, images: Path, features: Pa
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m loc_pipeline.adapt", description=" ".join(__doc__.split("\n\n")[0].split()))
-    p.add_argument("--reference", type=Path, required=True, help="COLMAP model of the database images, with its points")
+    p = argparse.ArgumentParser(prog="python -m loc_pipeline.adapt",
+                                description=" ".join(__doc__.split("\n\n")[0].split()))
+    p.add_argument("--reference", type=Path, required=True,
+                   help="COLMAP model of the database images, with its points")
     p.add_argument("--images", type=Path, required=True, help="image folder the model's names are relative to")
-    p.add_argument("--matcher", required=True, metavar="PRESET", help="the pruner preset to adapt (lecot, oanet, cne, ...)")
+    p.add_argument("--matcher", required=True, metavar="PRESET",
+                   help="the pruner preset to adapt (lecot, oanet, cne, ...)")
     p.add_argument("--minutes", type=float, required=True, help="the fine-tune's wall-time budget")
     p.add_argument("--out", type=Path, required=True, help="the weights file to write (the chosen weights)")
     p.add_argument("--config", type=Path, help="localization config (its extract and adapt sections)")

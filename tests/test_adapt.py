@@ -23,7 +23,8 @@ QUICK = ["adapt.max_iterations=2", "adapt.val_every=1", "adapt.batch=2", "adapt.
     ("night_fraction", 2, "[0, 1]"), ("max_iterations", 0.5, "whole number"), ("control", 3, "training dump"),
 ])
 def test_bad_adapt_values_are_refused_by_name(key, value, words):
-    with pytest.raises(config_mod.ConfigError, match=rf"adapt\.{key}.*{words}" if words[0] != "[" else rf"adapt\.{key}"):
+    pattern = rf"adapt\.{key}.*{words}" if words[0] != "[" else rf"adapt\.{key}"
+    with pytest.raises(config_mod.ConfigError, match=pattern):
         config_mod.load(None, [f"adapt.{key}={value}"])
 
 
@@ -58,7 +59,7 @@ def test_adapted_run_never_sees_a_query_and_resumes_identically(town_lecot_run, 
     workdir = Path(info["report"]).parent
     queries = {line.split()[0] for line in Path(first["queries"]).read_text().splitlines()}
     db = {n for n in list_h5_names(Path(first["features"])) if n not in queries}
-    seen = set(list_h5_names(workdir / "features.h5"))
+    seen = set(list_h5_names(Path(report["map_dir"]) / "features.h5"))
     assert seen and not seen & queries
     assert {n.split("/", 1)[1] if n.startswith("night-") else n for n in seen} <= db
     assert set(report["held_out_images"]) <= db
@@ -94,11 +95,17 @@ def test_standalone_adapt_writes_the_chosen_weights(town_lecot_run, small_town, 
     out = tmp_path / "lecot_town.pth"
     argv = ["--reference", str(_sfm(town_lecot_run)), "--images",
             json.loads((town_lecot_run / "manifest.json").read_text())["image_dir"],
-            "--features", str(features), "--matcher", "lecot", "--minutes", "1", "--out", str(out), "--set", "extract.max_keypoints=1024",
+            "--features", str(features), "--matcher", "lecot", "--minutes", "1", "--out", str(out),
+            "--set", "extract.max_keypoints=1024",
             *[x for s in QUICK for x in ("--set", s)]]
     assert adapt.main(argv) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out.exists() and printed["kept"] in ("adapted", "original") and printed["iterations"] == 2
+    report = tmp_path / "lecot_town-adapt" / "adapt.json"
+    first_dir = json.loads(report.read_text())["map_dir"]
+    assert adapt.main([*argv, "--set", "adapt.holdout=0.5"]) == 0  # another split: new dumps, none reused
+    assert json.loads(report.read_text())["map_dir"] != first_dir and Path(first_dir).is_dir()
+    capsys.readouterr()
     with h5py.File(features, "r"):
         pass  # the run's features file is left readable and unchanged in name
     assert not any(n.startswith("night-") for n in list_h5_names(features))
