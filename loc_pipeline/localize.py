@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--outputs", type=Path, help="output folder (default: outputs/<dataset>/<matcher>)")
     p.add_argument("--adapt", type=float, metavar="MINUTES", default=None,
                    help="fine-tune the pruner on the map's own database pairs for at most MINUTES before matching the "
-                        "queries (config section 'adapt'; loc_pipeline.adapt, docs/adapt.md)")
+                        "queries (config section 'adapt'; loc_pipeline.adapt, docs/usage.md)")
     p.add_argument("--overwrite", action="store_true", help="recompute every stage instead of resuming")
     p.add_argument("--skip-unreadable", action="store_true",
                    help="skip unreadable images with a warning instead of stopping")

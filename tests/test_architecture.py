@@ -1,9 +1,10 @@
 """The code's shape as a checked contract: the import layers of pyproject.toml (docs/usage.md), no import cycle
-between any two modules, and no function too long to hold in mind (the synthetic renderer's texture painters
-excepted)."""
+between any two modules, no function too long to hold in mind (the synthetic renderer's texture painters
+excepted), and no help text or Markdown link that sends the reader to a page that is not there."""
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -92,3 +93,24 @@ def test_no_function_over_80_lines(package):
     found = {f"{p.relative_to(ROOT).as_posix()}:{name}": n for p in sorted((ROOT / package).rglob("*.py"))
              if p.relative_to(ROOT).as_posix() not in LONG_FUNCTIONS_ALLOWED for name, n in long_functions(p)}
     assert found == {}, f"functions over {MAX_FUNCTION_LINES} lines: split them by what their parts do"
+
+
+DOC_NAME = re.compile(r"\bdocs/[A-Za-z0-9_]+\.md\b")
+MD_LINK = re.compile(r"\]\(([^)#\s]+\.md)(?:#[^)]*)?\)")
+
+
+def test_every_doc_the_code_names_exists():
+    """A help text or docstring that sends the reader to docs/NAME.md must name a page that is there."""
+    named = {(p.relative_to(ROOT).as_posix(), m) for package in PACKAGES + ("experiments",)
+             for p in sorted((ROOT / package).rglob("*.py")) for m in DOC_NAME.findall(p.read_text())}
+    missing = sorted(f"{where}: {doc}" for where, doc in named if not (ROOT / doc).is_file())
+    assert missing == []
+
+
+def test_every_markdown_link_resolves():
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "matchers").rglob("*.md")),
+             *sorted((ROOT / "experiments").glob("*.md"))]
+    broken = sorted(f"{page.relative_to(ROOT).as_posix()} -> {link}" for page in pages
+                    for link in MD_LINK.findall(page.read_text())
+                    if "://" not in link and not (page.parent / link).resolve().is_file())
+    assert broken == []
