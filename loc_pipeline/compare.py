@@ -1,10 +1,11 @@
-"""``python -m loc_pipeline.compare RUN_A RUN_B [--threshold M DEG]``: is run A's localization better than run B's
-on the same queries, beyond noise?
+"""``python -m loc_pipeline.compare RUN_A RUN_B [--pair RUN_A RUN_B ...] [--threshold M DEG]``: is run A's
+localization better than run B's on the same queries, beyond noise?
 
 Both run folders (of ``loc_pipeline.localize``, with ground truth) hold ``errors.csv`` per split. For each condition
 (day, night, all) the command prints each run's share of queries within the threshold, the paired difference A − B
 and its 95 % bootstrap interval over queries (:func:`matchers.training.intervals.paired_interval`), and whether the
-interval excludes zero. A query missing from one run counts as failed there.
+interval excludes zero. ``--pair`` adds the runs of another scene: the queries of every scene are pooled, each
+paired with itself. Two runs of one scene must hold the same queries.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import argparse
 import csv
 import sys
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -37,14 +39,25 @@ def query_errors(run: Path) -> dict[str, tuple[str, float, float]]:
     return out
 
 
-def compare(run_a: Path, run_b: Path, metres: float, degrees: float) -> list[dict]:
-    """Per condition and for all queries: the runs' shares within (``metres``, ``degrees``) and their paired
-    interval."""
+def paired_errors(run_a: Path, run_b: Path) -> tuple[dict, dict]:
+    """The per-query errors of two runs of one scene, checked to hold the same queries."""
     a, b = query_errors(run_a), query_errors(run_b)
     if set(a) != set(b):
         only = sorted(set(a) ^ set(b))[:5]
         raise CompareError(f"{run_a} and {run_b} hold other queries (e.g. {', '.join(only)}): compare runs of one "
                            "dataset and split")
+    return a, b
+
+
+def compare(run_a: Path, run_b: Path, metres: float, degrees: float,
+            more: Sequence[tuple[Path, Path]] = ()) -> list[dict]:
+    """Per condition and for all queries: the runs' shares within (``metres``, ``degrees``) and their paired
+    interval; ``more`` holds further (A, B) runs of other scenes, pooled with the first."""
+    a, b = {}, {}
+    for scene, (ra, rb) in enumerate([(run_a, run_b), *more]):
+        ea, eb = paired_errors(Path(ra), Path(rb))
+        a.update({f"{scene}/{n}": e for n, e in ea.items()})
+        b.update({f"{scene}/{n}": e for n, e in eb.items()})
     names = sorted(a)
     rows = []
     for condition in sorted({a[n][0] for n in names}) + ["all"]:
@@ -59,10 +72,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m loc_pipeline.compare", description=__doc__.splitlines()[0])
     p.add_argument("run_a", type=Path)
     p.add_argument("run_b", type=Path)
+    p.add_argument("--pair", type=Path, nargs=2, action="append", default=[], metavar=("RUN_A", "RUN_B"),
+                   help="the two runs of another scene, pooled with the first (repeatable)")
     p.add_argument("--threshold", type=float, nargs=2, default=(0.25, 2.0), metavar=("METRES", "DEGREES"))
     a = p.parse_args(argv)
     try:
-        rows = compare(a.run_a, a.run_b, *a.threshold)
+        rows = compare(a.run_a, a.run_b, *a.threshold, more=a.pair)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         return USER_ERROR_EXIT
@@ -72,7 +87,9 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"| {r['condition']} | {r['queries']} | {100 * r['a']:.1f} | {100 * r['b']:.1f} | {100 * r['mean']:+.1f} | "
               f"[{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}] | {'no' if r['excludes_zero'] else 'yes'} |")
-    print(f"\nA: {a.run_a}\nB: {a.run_b}\npaired percentile bootstrap over queries; values in % of queries.")
+    for ra, rb in [(a.run_a, a.run_b), *a.pair]:
+        print(f"\nA: {ra}\nB: {rb}", end="")
+    print("\npaired percentile bootstrap over queries; values in % of queries.")
     return 0
 
 
