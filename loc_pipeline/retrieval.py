@@ -161,7 +161,8 @@ def main(features: Path, db_names: Sequence[str], query_names: Sequence[str], ou
 
     centres = vocabulary(sparse, vocabulary_sample(db_names, conf), conf, cache_dir / f"vlad-vocab-{tag}.h5",
                          overwrite)
-    descs = global_descriptors(sparse, names, centres, cache_dir / f"vlad-{tag}.h5", overwrite, str(features))
+    # the features file's name (it holds the extract config's hash), not its path: a moved outputs folder resumes
+    descs = global_descriptors(sparse, names, centres, cache_dir / f"vlad-{tag}.h5", overwrite, Path(features).name)
     db, q = read_global(descs, db_names), read_global(descs, query_names)
     sim = q @ db.T
     index = {n: i for i, n in enumerate(db_names)}

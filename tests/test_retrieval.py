@@ -70,6 +70,26 @@ def test_queries_retrieve_the_database_images_they_resemble(tmp_path):
     assert all(a != b for a, b in db_pairs), "an image never retrieves itself"
 
 
+def test_a_moved_outputs_folder_resumes_retrieval(tmp_path):
+    """Every stage resumes in a copied or moved folder: the descriptors' provenance names the features file, not
+    where it lay."""
+    import shutil
+
+    rng = np.random.default_rng(1)
+    names = [f"db/{i}.jpg" for i in range(4)] + ["q/0.jpg"]
+    (tmp_path / "run").mkdir()
+    _features(tmp_path / "run" / "features.h5", names, rng, [rng.normal(size=128) for _ in names])
+    conf = {"vocabulary_size": 4, "descriptors_per_image": 100}
+    first = read_pairs(retrieval.main(tmp_path / "run" / "features.h5", names[:4], names[4:], tmp_path / "run" /
+                                      "p.txt", conf, 2, tmp_path / "run"))
+    shutil.copytree(tmp_path / "run", tmp_path / "moved")
+    (descs,) = (tmp_path / "moved").glob("vlad-[0-9a-f]*.h5")
+    stamp = descs.stat().st_mtime_ns
+    again = retrieval.main(tmp_path / "moved" / "features.h5", names[:4], names[4:], tmp_path / "moved" / "p2.txt",
+                           conf, 2, tmp_path / "moved")
+    assert read_pairs(again) == first and descs.stat().st_mtime_ns == stamp
+
+
 def test_unknown_and_removed_keys_are_refused(tmp_path):
     from matchers.base import ConfigError
     with pytest.raises(ConfigError, match="retrieval.dense"):
