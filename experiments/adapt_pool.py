@@ -5,7 +5,8 @@ folders (``localize --adapt`` writes one a split, ``loc_pipeline.adapt`` one a m
 pairs (``map-val.h5``) with the original weights, the weights the run kept (the adapted file, or the original where
 adaptation lost), the control's file where one was kept, and NN-ratio (0.8, mutual), all with ``--estimator`` and
 ``--draws`` draws a pair. It prints a row a map and, over the pairs of every map together, each method's mAP5° minus
-NN-ratio's and minus the original's with the 95 % bootstrap interval over pairs (:mod:`matchers.training.intervals`).
+NN-ratio's and minus the original's with the 95 % bootstrap interval over pairs (:mod:`matchers.training.intervals`),
+and on the maps with a control, the adapted weights minus the control's.
 The kept checkpoint was chosen on these pairs (with fewer draws), so its rows lean high.
 """
 from __future__ import annotations
@@ -84,6 +85,11 @@ def main(argv=None) -> int:
     est = ESTIMATOR_LABELS[a.estimator]
     for reference in (NN_RATIO, "original"):
         print(interval_table(list(pooled.items()), reference, f"mAP5° {est}") + "\n")
+    controlled = [s for _, s in rows if "control" in s]
+    if controlled:  # adapted against the equal-compute control, on the maps that have one
+        both = {m: np.concatenate([s[m] for s in controlled]) for m in ("adapted", "control")}
+        print(f"maps with a control ({len(controlled)}):\n" + interval_table(list(both.items()), "control",
+                                                                            f"mAP5° {est}") + "\n")
     print(f"{len(rows)} maps, {a.draws} draw{'s' if a.draws > 1 else ''} a pair.")
     return 0
 
