@@ -115,3 +115,18 @@ def test_standalone_adapt_writes_the_chosen_weights(town_lecot_run, small_town, 
     assert "adapt.min_val_pairs=100000" in capsys.readouterr().err
     assert adapt.main([*argv, "--control", str(tmp_path / "missing.h5")]) == 2
     assert "config key 'adapt.control': no such dump" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("network", ["oanet", "cne"])
+def test_standalone_adapt_fine_tunes_oanet_and_cne(town_lecot_run, tmp_path, capsys, network):
+    """The other two pruners adapt as LeCoT does: their wide candidates and side cues, two iterations, a report."""
+    out = tmp_path / f"{network}_town.pth"
+    argv = ["--reference", str(_sfm(town_lecot_run)), "--images",
+            json.loads((town_lecot_run / "manifest.json").read_text())["image_dir"],
+            "--features", str(next(town_lecot_run.glob("feats-*.h5"))), "--matcher", network, "--minutes", "1",
+            "--out", str(out), "--set", "extract.max_keypoints=1024", *[x for s in QUICK for x in ("--set", s)]]
+    assert adapt.main(argv) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out.exists() and printed["iterations"] == 2
+    report = json.loads((tmp_path / f"{network}_town-adapt" / "adapt.json").read_text())
+    assert report["preset"] == network and report["matcher"]["name"] == network
