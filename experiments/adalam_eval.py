@@ -29,7 +29,7 @@ from matchers.protocol import RATIO_THRESHOLD
 from matchers.training import metrics
 from matchers.training.data import read_pairs
 from matchers.training.evaluate import (ESTIMATOR_LABELS, NN_RATIO_MUTUAL, baseline_label, evaluate_baseline,
-                                        markdown_table)
+                                        markdown_table, pose_draws)
 
 GEOMETRY_GROUPS = {"scale_rate_threshold": "logscales", "orientation_difference_threshold": "doris"}
 """The dump group each of AdaLAM's checks reads."""
@@ -73,10 +73,10 @@ def adalam_confidence(pair: dict, conf: dict) -> np.ndarray:
     return confidence
 
 
-def evaluate_adalam(pairs: list[dict], conf: dict, estimator: str = "ransac") -> list[dict]:
-    """AdaLAM + ``estimator`` rows (prec, rec, err_q/err_t under the keys ``*_ransac``), as
-    ``evaluate.evaluate_baseline`` makes them, and the number of matches AdaLAM ``kept``; ``prosac`` samples the
-    kept matches in the order of AdaLAM's confidence."""
+def evaluate_adalam(pairs: list[dict], conf: dict, estimator: str = "ransac", draws: int = 1) -> list[dict]:
+    """AdaLAM + ``estimator`` rows (prec, rec, err_q/err_t under the keys ``*_ransac``, ``ransac_draws`` for
+    ``draws`` > 1), as ``evaluate.evaluate_baseline`` makes them, and the number of matches AdaLAM ``kept``;
+    ``prosac`` samples the kept matches in the order of AdaLAM's confidence."""
     rows = []
     for p in pairs:
         xs, ys = p["xs"].reshape(-1, 4), p["ys"].reshape(-1)
@@ -85,7 +85,11 @@ def evaluate_adalam(pairs: list[dict], conf: dict, estimator: str = "ransac") ->
         prec, rec = metrics.precision_recall(mask, ys)
         eq, et = metrics.eval_decompose(xs[:, :2], xs[:, 2:], p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask=mask,
                                         method=estimator, confidence=confidence)
-        rows.append({"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et, "kept": int(mask.sum())})
+        row = {"prec": prec, "rec": rec, "err_q_ransac": eq, "err_t_ransac": et, "kept": int(mask.sum())}
+        if draws > 1:
+            row["ransac_draws"] = pose_draws(xs, p["Rs"].reshape(3, 3), p["ts"].reshape(3), mask, draws, estimator,
+                                             confidence)
+        rows.append(row)
     return rows
 
 

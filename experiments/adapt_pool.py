@@ -3,8 +3,8 @@
 ``python -m experiments.adapt_pool RUN [RUN ...] --draws 10 --threads 1`` finds every ``adapt.json`` under the run
 folders (``localize --adapt`` writes one a split, ``loc_pipeline.adapt`` one a map) and scores each map's held-out
 pairs (``map-val.h5``) with the original weights, the weights the run kept (the adapted file, or the original where
-adaptation lost), the control's file where one was kept, and NN-ratio (0.8, mutual), all with ``--estimator`` and
-``--draws`` draws a pair. It prints a row a map and, over the pairs of every map together, each method's mAP5° minus
+adaptation lost), the control's file where one was kept, NN-ratio (0.8, mutual) and, with ``--adalam``, AdaLAM, all
+with ``--estimator`` and ``--draws`` draws a pair. It prints a row a map and, over the pairs of every map together, each method's mAP5° minus
 NN-ratio's and minus the original's with the 95 % bootstrap interval over pairs (:mod:`matchers.training.intervals`),
 and on the maps with a control, the adapted weights minus the control's.
 The kept checkpoint was chosen on these pairs (with fewer draws), so its rows lean high.
@@ -22,7 +22,10 @@ from matchers.training.data import read_pairs
 from matchers.training.evaluate import ESTIMATOR_LABELS, evaluate_baseline, evaluate_model, pruner
 from matchers.training.intervals import interval_table, pose_scores
 
+from experiments.adalam_eval import evaluate_adalam, parse_conf
+
 NN_RATIO = "NN-ratio(0.8, mutual)"
+ADALAM = "AdaLAM"
 
 
 def adapt_reports(runs: list[Path]) -> list[Path]:
@@ -44,8 +47,9 @@ def map_weights(report_path: Path, report: dict) -> dict[str, Path]:
     return out
 
 
-def score_map(report_path: Path, estimator: str, draws: int) -> dict[str, np.ndarray]:
-    """Per held-out pair of one map, each method's score (its share of draws within 5°)."""
+def score_map(report_path: Path, estimator: str, draws: int, adalam: bool = False) -> dict[str, np.ndarray]:
+    """Per held-out pair of one map, each method's score (its share of draws within 5°); AdaLAM's (its default
+    conf, on the stored 1-NN matches: ``experiments.adalam_eval``) too with ``adalam``."""
     report = json.loads(report_path.read_text())
     map_dir = Path(report.get("map_dir", report_path.parent))
     pairs = read_pairs(map_dir / "map-val.h5")
@@ -54,6 +58,8 @@ def score_map(report_path: Path, estimator: str, draws: int) -> dict[str, np.nda
                                                estimator=estimator, draws=draws))
               for name, w in map_weights(report_path, report).items()}
     scores[NN_RATIO] = pose_scores(evaluate_baseline(pairs, ratio=0.8, mutual=True, estimator=estimator, draws=draws))
+    if adalam:
+        scores[ADALAM] = pose_scores(evaluate_adalam(pairs, parse_conf([]), estimator, draws))
     return scores
 
 
@@ -72,14 +78,15 @@ def main(argv=None) -> int:
     p.add_argument("--estimator", choices=("ransac", "prosac"), default="prosac")
     p.add_argument("--draws", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--adalam", action="store_true", help="also score AdaLAM (its default conf) on the same pairs")
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
     rows = []
     for path in adapt_reports(a.runs):
-        rows.append((str(path.parent), score_map(path, a.estimator, a.draws)))
+        rows.append((str(path.parent), score_map(path, a.estimator, a.draws, a.adalam)))
         print(f"scored {path}", flush=True)
-    methods = ["original", "adapted", "control", NN_RATIO]
+    methods = ["original", "adapted", "control", NN_RATIO] + ([ADALAM] if a.adalam else [])
     print("\n" + per_map_table(rows, methods) + "\n")
     pooled = {m: np.concatenate([s[m] for _, s in rows]) for m in methods if all(m in s for _, s in rows)}
     est = ESTIMATOR_LABELS[a.estimator]

@@ -24,3 +24,8 @@ def test_the_dump_evaluation_rebuilds_the_matchers_inputs(fountain, tmp_path, ca
     printed = capsys.readouterr().out
     assert "| AdaLAM + PROSAC |" in printed and "| NN-ratio(0.8, mutual) + PROSAC |" in printed
     assert "Pose by PROSAC" in printed and "+ RANSAC" not in printed
+    pairs = read_pairs(tmp_path / "d.h5")
+    one = adalam_eval.evaluate_adalam(pairs, dict(AdaLAM.default_conf), "prosac")[0]
+    many = adalam_eval.evaluate_adalam(pairs, dict(AdaLAM.default_conf), "prosac", draws=3)[0]
+    assert len(many["ransac_draws"]) == 2 and "ransac_draws" not in one  # draw 0 is the row's own, as a baseline's
+    assert (many["err_q_ransac"], many["err_t_ransac"]) == (one["err_q_ransac"], one["err_t_ransac"])
