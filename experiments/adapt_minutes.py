@@ -8,8 +8,9 @@ checkpoint at budget t is the one ``--adapt t`` keeps (same seed, constant rate;
 does). A budget keeps that checkpoint when it beats the original weights on the fine-tune's own held-out score,
 else the original, as the stage does; ``W/budget-T/adapt.json`` records it in the stage's layout, so that
 ``experiments.adapt_pool`` pools it with other maps. Then every held-out pair is scored with ``--draws`` PROSAC
-draws: a row a budget, mAP5° minus the original's and minus NN-ratio's with the paired 95 % bootstrap interval.
-A run cut short starts its fine-tune over (its budgets are wall time); the map's dumps are reused.
+draws (``--max-pairs``: that many, spread evenly): a row a budget, mAP5° minus the original's and minus NN-ratio's
+with the paired 95 % bootstrap interval. A run cut short starts its fine-tune over (its budgets are wall time); the
+map's dumps are reused; ``--rescore`` only scores the budgets a finished run wrote.
 """
 from __future__ import annotations
 
@@ -26,8 +27,7 @@ from matchers.training.data import read_pairs
 from matchers.training.evaluate import evaluate_baseline, evaluate_model, pruner
 from matchers.training.intervals import paired_interval, pose_scores
 
-NN_RATIO = "NN-ratio(0.8, mutual)"
-
+from experiments.adapt_pool import NN_RATIO, spread
 
 def run_budgets(a, budgets: list[float], original_score: float, meta: dict, workdir: Path) -> list[dict]:
     """Fine-tune to each cumulative budget (minutes) in turn; a record a budget of what the stage would keep."""
@@ -68,6 +68,17 @@ def training_seconds(log: Path) -> float:
         return float(list(csv.DictReader(f))[-1]["elapsed_s"])
 
 
+def written_record(folder: Path) -> dict:
+    """A budget's record back from the ``adapt.json`` an earlier run wrote in ``folder`` (``--rescore``)."""
+    path = folder / stage.REPORT
+    if not path.exists():
+        raise SystemExit(f"--rescore: no {path}; run without --rescore first")
+    report = json.loads(path.read_text())
+    weights = report["matcher"]["weights"] if report["kept"] == "adapted" else None
+    return {"minutes": report["minutes"], "train_s": report["train_s"], "iterations": report["iterations"],
+            "kept": report["kept"], "score": report["scores"]["adapted"], "weights": weights, "folder": str(folder)}
+
+
 def budget_report(record: dict, base: dict) -> dict:
     """A budget's ``adapt.json`` in the stage's layout (what ``experiments.adapt_pool`` reads)."""
     matcher = {**base["matcher"], "weights": record["weights"]} if record["kept"] == "adapted" else base["matcher"]
@@ -76,10 +87,11 @@ def budget_report(record: dict, base: dict) -> dict:
             "scores": {**base["scores"], "adapted": record["score"]}}
 
 
-def score_budgets(records: list[dict], preset: str, network: str, original: Path, val: Path,
-                  draws: int) -> tuple[dict[str, np.ndarray], dict[float, np.ndarray]]:
-    """Per held-out pair: the original's and NN-ratio's scores, and each budget's kept weights' (one pass a file)."""
-    pairs = read_pairs(val)
+def score_budgets(records: list[dict], preset: str, network: str, original: Path, val: Path, draws: int,
+                  max_pairs: int | None = None) -> tuple[dict[str, np.ndarray], dict[float, np.ndarray]]:
+    """Per held-out pair (``max_pairs`` of them, spread evenly): the original's and NN-ratio's scores, and each
+    budget's kept weights' (one pass a file)."""
+    pairs = spread(read_pairs(val), max_pairs)
     cache: dict[str, np.ndarray] = {}
 
     def score(weights: Path) -> np.ndarray:
@@ -122,6 +134,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--draws", type=int, default=10, help="PROSAC draws a held-out pair when re-scoring")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. adapt.holdout=0.3 (repeatable)")
+    p.add_argument("--max-pairs", type=int, default=None,
+                   help="re-score at most this many held-out pairs, spread evenly (a large map has thousands)")
+    p.add_argument("--rescore", action="store_true",
+                   help="only re-score the budgets an earlier run of this --workdir wrote (W/budget-T/adapt.json)")
     p.add_argument("--threads", type=int, default=None)
     a = p.parse_args(argv)
     if any(b <= 0 for b in a.budgets) or a.budgets != sorted(set(a.budgets)):
@@ -151,16 +167,20 @@ def main(argv=None) -> int:
     meta = stage.weights_meta(original, network, kind, side, {
         "from": original.name, "map_images": len(names), "held_out_images": len(split.held_out), "pairs": counts,
         "minutes": a.budgets[-1]}, conf["adapt"])
-    t = stage.train_args(preset, kind, side, original, train_h5, val_h5, a.workdir / "run", conf["adapt"],
-                         a.budgets[0])
-    score0 = stage.held_out_score(t, original)
-    records = run_budgets(t, a.budgets, score0, meta, a.workdir)
-    base = {"preset": preset, "original_weights": str(original), "held_out_images": split.held_out,
-            "map_dir": str(a.workdir / "map"), "map_images": len(names), "pairs": counts, "matcher": conf["matcher"],
-            "scores": {"metric": "mAP5 (PROSAC) on the held-out map pairs", "original": score0}}
-    for r in records:
-        atomic_write_json(Path(r["folder"]) / stage.REPORT, budget_report(r, base))
-    fixed, scored = score_budgets(records, preset, network, original, val_h5, a.draws)
+    if a.rescore:
+        records = [written_record(a.workdir / f"budget-{m:g}") for m in a.budgets]
+    else:
+        t = stage.train_args(preset, kind, side, original, train_h5, val_h5, a.workdir / "run", conf["adapt"],
+                             a.budgets[0])
+        score0 = stage.held_out_score(t, original)
+        records = run_budgets(t, a.budgets, score0, meta, a.workdir)
+        base = {"preset": preset, "original_weights": str(original), "held_out_images": split.held_out,
+                "map_dir": str(a.workdir / "map"), "map_images": len(names), "pairs": counts,
+                "matcher": conf["matcher"],
+                "scores": {"metric": "mAP5 (PROSAC) on the held-out map pairs", "original": score0}}
+        for r in records:
+            atomic_write_json(Path(r["folder"]) / stage.REPORT, budget_report(r, base))
+    fixed, scored = score_budgets(records, preset, network, original, val_h5, a.draws, a.max_pairs)
     print(f"\n{a.reference}: {len(names)} database images, {len(split.held_out)} held out; {counts['train']} "
           f"training, {counts['val']} held-out pairs; {a.draws} PROSAC draws a pair\n")
     print(budget_table(records, fixed, scored))

@@ -47,12 +47,19 @@ def map_weights(report_path: Path, report: dict) -> dict[str, Path]:
     return out
 
 
-def score_map(report_path: Path, estimator: str, draws: int, adalam: bool = False) -> dict[str, np.ndarray]:
-    """Per held-out pair of one map, each method's score (its share of draws within 5°); AdaLAM's (its default
-    conf, on the stored 1-NN matches: ``experiments.adalam_eval``) too with ``adalam``."""
+def spread(pairs: list, most: int | None) -> list:
+    """At most ``most`` of ``pairs``, spread evenly over the list (every k-th), or all of them."""
+    return pairs[:: -(-len(pairs) // most)] if most and len(pairs) > most else pairs
+
+
+def score_map(report_path: Path, estimator: str, draws: int, adalam: bool = False,
+              max_pairs: int | None = None) -> dict[str, np.ndarray]:
+    """Per held-out pair of one map (``max_pairs`` of them, spread evenly), each method's score (its share of draws
+    within 5°); AdaLAM's (its default conf, on the stored 1-NN matches: ``experiments.adalam_eval``) too with
+    ``adalam``."""
     report = json.loads(report_path.read_text())
     map_dir = Path(report.get("map_dir", report_path.parent))
-    pairs = read_pairs(map_dir / "map-val.h5")
+    pairs = spread(read_pairs(map_dir / "map-val.h5"), max_pairs)
     network = report["matcher"]["name"]
     scores = {name: pose_scores(evaluate_model(pruner(report["preset"], weights=w), network, pairs,
                                                estimator=estimator, draws=draws))
@@ -79,12 +86,13 @@ def main(argv=None) -> int:
     p.add_argument("--draws", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--adalam", action="store_true", help="also score AdaLAM (its default conf) on the same pairs")
+    p.add_argument("--max-pairs", type=int, default=None, help="at most this many held-out pairs a map, spread evenly")
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
     rows = []
     for path in adapt_reports(a.runs):
-        rows.append((str(path.parent), score_map(path, a.estimator, a.draws, a.adalam)))
+        rows.append((str(path.parent), score_map(path, a.estimator, a.draws, a.adalam, a.max_pairs)))
         print(f"scored {path}", flush=True)
     methods = ["original", "adapted", "control", NN_RATIO] + ([ADALAM] if a.adalam else [])
     print("\n" + per_map_table(rows, methods) + "\n")

@@ -39,6 +39,8 @@ def test_budgets_continue_one_fine_tune_and_write_poolable_reports(tmp_path):
     for r in records:
         assert r["kept"] == "adapted" and Path(r["weights"]).parent == Path(r["folder"])
         (Path(r["folder"]) / "adapt.json").write_text(json.dumps(adapt_minutes.budget_report(r, base)))
+        assert adapt_minutes.written_record(Path(r["folder"])) == {k: r[k] for k in (
+            "minutes", "train_s", "iterations", "kept", "score", "weights", "folder")}  # what --rescore reads back
     (tmp_path / "map-val.h5").write_bytes(val.read_bytes())
     pooled = adapt_pool.score_map(tmp_path / "budget-0.01" / "adapt.json", "prosac", 1)
     fixed, scored = adapt_minutes.score_budgets(records, "oanet-paper", "oanet", original, val, 1)
@@ -52,3 +54,9 @@ def test_budgets_must_ascend():
     with pytest.raises(SystemExit):
         adapt_minutes.parse_args(["--reference", "m", "--images", "i", "--features", "f", "--matcher", "lecot",
                                   "--budgets", "3", "1", "--workdir", "w"])
+
+
+def test_pairs_are_thinned_evenly():
+    assert adapt_pool.spread(list(range(10)), 4) == [0, 3, 6, 9] and adapt_pool.spread([1, 2], None) == [1, 2]
+    with pytest.raises(SystemExit, match="--rescore: no"):
+        adapt_minutes.written_record(Path("/nonexistent/budget-5"))
