@@ -41,7 +41,7 @@ def run_budgets(a, budgets: list[float], original_score: float, meta: dict, work
         if summary is None or minutes - spent / 60.0 > 0:
             a.max_minutes = minutes - spent / 60.0
             summary = train_mod.train(a)
-            spent += training_seconds(a.out / "log.csv")
+            spent += training_seconds(a.out / "log.csv", summary["wall_s"], a.val_every)
             a.init, a.resume = None, a.out / "checkpoint.pth"  # the next budget continues this fine-tune
         folder = workdir / f"budget-{minutes:g}"
         folder.mkdir(parents=True, exist_ok=True)
@@ -59,13 +59,15 @@ def run_budgets(a, budgets: list[float], original_score: float, meta: dict, work
     return records
 
 
-def training_seconds(log: Path) -> float:
-    """The wall time a fine-tune's last stop was at (its ``log.csv``'s last ``elapsed_s``, taken before the stop's
-    validation): what the stage's ``minutes`` cap counts, so that a continued budget trains as long as a capped run."""
+def training_seconds(log: Path, wall_s: float, val_every: int) -> float:
+    """A fine-tune's wall time less the validation it ran only because it stopped (``log.csv``'s last row, off the
+    ``val_every`` grid, logs the time before it): what a continuous run of the stage's cap would have spent by then,
+    so that a continued budget trains as long as a capped run."""
     import csv
 
     with open(log) as f:
-        return float(list(csv.DictReader(f))[-1]["elapsed_s"])
+        last = list(csv.DictReader(f))[-1]
+    return float(last["elapsed_s"]) if int(last["iteration"]) % val_every else wall_s
 
 
 def written_record(folder: Path) -> dict:

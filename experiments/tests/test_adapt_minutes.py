@@ -60,3 +60,11 @@ def test_pairs_are_thinned_evenly():
     assert adapt_pool.spread(list(range(10)), 4) == [0, 3, 6, 9] and adapt_pool.spread([1, 2], None) == [1, 2]
     with pytest.raises(SystemExit, match="--rescore: no"):
         adapt_minutes.written_record(Path("/nonexistent/budget-5"))
+
+
+def test_a_stop_off_the_validation_grid_does_not_count_its_validation(tmp_path):
+    log = tmp_path / "log.csv"
+    log.write_text("iteration,elapsed_s\n10,20.0\n20,41.0\n25,60.5\n")
+    assert adapt_minutes.training_seconds(log, 75.0, 20) == 60.5  # validated at 25 only because it stopped there
+    log.write_text("iteration,elapsed_s\n10,20.0\n20,41.0\n")
+    assert adapt_minutes.training_seconds(log, 62.0, 20) == 62.0  # the validation at 20 a continuous run does too
